@@ -1,0 +1,146 @@
+"""Configuration: one dataclass, a docstring per field, and named presets.
+
+Presets: ``smoke`` (seconds; notebooks and tests), ``lite`` (a CPU-sized run),
+``paper_nerfbuster`` and ``paper_free`` (the paper's hyper-parameters, for a GPU).
+``get_config(name, **overrides)`` returns a preset with fields replaced.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+
+
+@dataclass
+class Config:
+    """Every knob of a ctnerf-lite run."""
+
+    # --- field -------------------------------------------------------------------------------
+    field: str = "triplane"
+    """Radiance field: 'triplane' (fast, CPU) or 'mlp' (the paper's / BARF's 8x128 MLP)."""
+    mlp_depth: int = 8
+    """MLP field: number of hidden layers."""
+    mlp_width: int = 128
+    """MLP field: hidden width."""
+    mlp_skip: int = 4
+    """MLP field: index of the layer whose input is concatenated with the encoded position (the 5th)."""
+    pe_pos: int = 10
+    """MLP field: positional-encoding frequencies L for positions."""
+    pe_dir: int = 4
+    """Positional-encoding frequencies L for view directions (0 = no view dependence)."""
+    plane_res: tuple = (16, 32, 64, 128)
+    """Tri-plane field: resolution of each level, coarse to fine (the coarse-to-fine schedule unlocks them)."""
+    plane_channels: int = 4
+    """Tri-plane field: feature channels per plane per level."""
+    decoder_width: int = 32
+    """Tri-plane field: hidden width of the small decoder MLP."""
+    tv_weight: float = 1e-4
+    """Tri-plane field: weight of the total-variation smoothness loss on the planes."""
+    dist_weight: float = 1e-2
+    """Weight of the distortion loss (compact weights along each ray: sharper rendered depth)."""
+    # --- rendering ---------------------------------------------------------------------------
+    n_samples: int = 32
+    """Samples per ray (stratified in inverse depth between near and far)."""
+    near: float = 0.5
+    """Near bound of z-depth along the optical axis (scene units) when the data gives none."""
+    far: float = 20.0
+    """Far bound of z-depth (scene units) when the data gives none."""
+    batch_rays: int = 512
+    """Photometric rays per iteration."""
+    white_bg: bool = False
+    """Composite the residual transmittance on white (object-centric data on white)."""
+    # --- correspondences ---------------------------------------------------------------------
+    matcher: str = "sift"
+    """Correspondence method: 'sift', 'dense' (DIS flow), 'lightglue' or 'roma' (weights needed)."""
+    n_m: int = 10000
+    """N_m: correspondences kept per pair (those with confidence > t_m)."""
+    t_m: float = 0.2
+    """t_m: minimum match confidence."""
+    n_s_total: int = 256
+    """Correspondences drawn per iteration over all pairs in E (N_s = n_s_total / len(E))."""
+    reproj_weight: float = 1.0
+    """Weight of the reprojection loss against the photometric loss."""
+    reproj_cap: float = 0.0
+    """Cap on |p' - p| per match in pixels (0 = the paper's plain L1)."""
+    match_upsample_below: int = 320
+    """Match at 2x (or more) when the image is narrower than this many pixels."""
+    # --- the incremental schedule ------------------------------------------------------------
+    n_init: int = 3
+    """N_init: frames in the initialisation stage."""
+    n_window: int = 4
+    """N_window: poses optimised in window BA."""
+    beta_init: int = 300
+    """Iterations of the initialisation stage."""
+    beta_track: int = 40
+    """Iterations of tracking per new frame."""
+    beta_window: int = 40
+    """Iterations of window BA per new frame."""
+    beta_global: int = 60
+    """Iterations of global BA per new frame."""
+    beta_post: int = 500
+    """Iterations of post optimisation."""
+    lr_field: float = 1e-2
+    """Field learning rate during the incremental stages (Adam)."""
+    lr_pose: float = 3e-3
+    """Pose learning rate during the incremental stages (Adam on se(3) updates)."""
+    lr_field_post: tuple = (1e-2, 1e-3)
+    """Field learning rate at the start and end of post optimisation (exponential decay)."""
+    lr_pose_post: tuple = (3e-3, 1e-5)
+    """Pose learning rate at the start and end of post optimisation (exponential decay)."""
+    c2f_incremental: float = 0.3
+    """Coarse-to-fine alpha (fraction of full frequency) held during the incremental stages."""
+    c2f_post: tuple = (0.1, 0.5)
+    """Fractions of post optimisation over which alpha ramps to full (BARF's barf_c2f)."""
+    # --- run ---------------------------------------------------------------------------------
+    seed: int = 0
+    """Random seed (runs on CPU are deterministic for a given seed)."""
+    device: str = "cpu"
+    """Torch device: 'cpu' or 'cuda'."""
+    threads: int = 0
+    """Torch CPU threads (0 = torch's default)."""
+    preset: str = "custom"
+    """Name of the preset this config came from."""
+
+    def replace(self, **kw) -> "Config":
+        """A copy with some fields replaced (unknown names raise)."""
+        names = {f.name for f in dataclasses.fields(self)}
+        bad = set(kw) - names
+        if bad:
+            raise ValueError(f"unknown config field(s): {', '.join(sorted(bad))}")
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PRESETS: dict[str, Config] = {
+    # seconds: notebooks and tests on 2 CPU cores
+    "smoke": Config(preset="smoke", plane_res=(16, 32, 64), plane_channels=4, decoder_width=32, n_samples=32,
+                    batch_rays=256, beta_init=120, beta_track=20, beta_window=15, beta_global=20, beta_post=150,
+                    n_m=2000),
+    # a CPU run: 30 frames at 160x120 in minutes
+    "lite": Config(preset="lite"),
+    # the paper's settings (GPU): NeRFBuster-style scenes
+    "paper_nerfbuster": Config(preset="paper_nerfbuster", field="mlp", n_samples=128, batch_rays=1024,
+                               beta_init=2000, beta_track=100, beta_window=200, beta_global=500,
+                               beta_post=200_000, lr_field=1e-3, lr_field_post=(1e-3, 1e-4),
+                               c2f_incremental=0.3, device="cuda"),
+    # the paper's settings (GPU): Free-Dataset scenes
+    "paper_free": Config(preset="paper_free", field="mlp", n_samples=128, batch_rays=1024,
+                         beta_init=4000, beta_track=200, beta_window=400, beta_global=900,
+                         beta_post=200_000, lr_field=1e-3, lr_field_post=(1e-3, 1e-4),
+                         c2f_incremental=0.3, device="cuda"),
+}
+
+
+def get_config(name: str = "lite", **overrides) -> Config:
+    """A preset by name, with fields overridden."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset '{name}' (choose from {', '.join(PRESETS)})")
+    return PRESETS[name].replace(**overrides)
+
+
+def default_preset() -> str:
+    """'smoke' when CTNERF_SMOKE=1 (set by the test command), else 'lite'."""
+    return "smoke" if os.environ.get("CTNERF_SMOKE", "") not in ("", "0") else "lite"
+

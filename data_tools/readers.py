@@ -1,0 +1,419 @@
+"""Readers: every supported folder layout -> :class:`Scene` (OpenCV axes, float images).
+
+Detected from the folder, in this order:
+
+==============================  ======================================================
+``transforms.json``             nerfstudio / instant-ngp / Blender (one file)
+``transforms_train.json`` ...   Blender NeRF-synthetic splits (``split=`` picks one)
+``cams_meta.npy``               Free-Dataset (F2-NeRF): c2w 3x4 (NeRF axes), K, k1 k2 p1 p2, near, far
+``poses_bounds.npy``            LLFF (with ``images`` or ``images_N``)
+``*_par.txt``                   Middlebury multi-view (x = K [R|t] X)
+``sparse/0``, ``sparse``        COLMAP model, text or binary (``cameras``, ``images``)
+a folder of images              no poses; needs ``fov_deg=`` for K
+==============================  ======================================================
+"""
+from __future__ import annotations
+
+import json
+import math
+import struct
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .scene import Scene, SceneError, gl_to_cv, llff_to_cv, natural_key, w2c_to_c2w
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".JPEG", ".PNG", ".bmp", ".tif", ".tiff")
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def read_image(path) -> np.ndarray:
+    """One image -> float32 [H, W, 3] in [0, 1]; RGBA is composited on white."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise SceneError(f"{path}: image file is missing")
+    im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if im is None:
+        raise SceneError(f"{path}: cannot be read as an image (corrupt or unsupported format)")
+    scale = 65535.0 if im.dtype == np.uint16 else 255.0
+    im = im.astype(np.float32) / scale
+    if im.ndim == 2:
+        im = np.repeat(im[..., None], 3, axis=2)
+    if im.shape[2] == 4:
+        rgb, a = im[..., [2, 1, 0]], im[..., 3:4]
+        return rgb * a + (1.0 - a)
+    return np.ascontiguousarray(im[..., [2, 1, 0]])
+
+
+def read_images(paths, K=None, dist=None) -> np.ndarray:
+    """Read a list of images of one size -> float32 [N,H,W,3]; undistorts when ``dist`` is non-zero."""
+    import cv2
+
+    if not paths:
+        raise SceneError("no images to read")
+    out, first = [], None
+    for p in paths:
+        im = read_image(p)
+        if first is None:
+            first = (im.shape, p)
+        elif im.shape != first[0]:
+            raise SceneError(f"{p}: image size {im.shape[1]}x{im.shape[0]} differs from "
+                             f"{first[0][1]}x{first[0][0]} of {first[1]} (mixed image sizes)")
+        if dist is not None and np.any(np.abs(dist) > 0):
+            im = cv2.undistort(im, K, np.asarray(dist, np.float64), newCameraMatrix=K)
+        out.append(im)
+    return np.stack(out).astype(np.float32)
+
+
+def _resolve_image(root: Path, fp: str) -> Path | None:
+    p = (root / fp)
+    if p.is_file():
+        return p
+    if p.suffix.lower() not in (e.lower() for e in IMAGE_EXTS):
+        for ext in (".png", ".jpg", ".jpeg", ".JPG", ".PNG"):
+            if p.with_name(p.name + ext).is_file():
+                return p.with_name(p.name + ext)
+    return None
+
+
+def _list_images(folder: Path) -> list[Path]:
+    return sorted((p for p in folder.iterdir() if p.suffix in IMAGE_EXTS), key=lambda p: natural_key(p.name))
+
+
+# ----------------------------------------------------------------------------- transforms.json
+
+
+def _intrinsics_from_json(meta: dict, fr: dict, size, src: Path):
+    """K [3,3] and distortion [4] from nerfstudio / instant-ngp / Blender keys (frame keys win)."""
+    get = lambda k: fr.get(k, meta.get(k))  # noqa: E731
+    w, h = size
+    if get("fl_x") is not None:
+        fx = float(get("fl_x"))
+        fy = float(get("fl_y") if get("fl_y") is not None else fx)
+        cx = float(get("cx") if get("cx") is not None else w / 2)
+        cy = float(get("cy") if get("cy") is not None else h / 2)
+    elif get("camera_angle_x") is not None:
+        fx = 0.5 * w / math.tan(0.5 * float(get("camera_angle_x")))
+        fy = 0.5 * h / math.tan(0.5 * float(get("camera_angle_y"))) if get("camera_angle_y") is not None else fx
+        cx, cy = w / 2, h / 2
+    else:
+        raise SceneError(f"{src}: no intrinsics (needs fl_x/fl_y/cx/cy or camera_angle_x)")
+    if get("w") is not None and int(get("w")) != w:  # intrinsics stated for another resolution
+        s = w / float(get("w"))
+        fx, fy, cx, cy = fx * s, fy * s, cx * s, cy * (h / float(get("h") or h))
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    dist = np.array([float(get(k) or 0.0) for k in ("k1", "k2", "p1", "p2")])
+    return K, dist
+
+
+def read_transforms_json(path: Path) -> Scene:
+    """nerfstudio / instant-ngp / Blender ``transforms*.json`` -> Scene."""
+    path = Path(path)
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SceneError(f"{path}: not valid JSON ({e})") from None
+    frames = meta.get("frames")
+    if not frames:
+        raise SceneError(f"{path}: no 'frames' listed")
+    root = path.parent
+    found, missing = [], 0
+    for fr in frames:
+        if "file_path" not in fr:
+            raise SceneError(f"{path}: a frame has no 'file_path'")
+        p = _resolve_image(root, fr["file_path"])
+        if p is None:
+            missing += 1
+        else:
+            found.append((p, fr))
+    if missing:
+        warnings.warn(f"{path}: {missing} of {len(frames)} frames skipped (image file missing)", stacklevel=3)
+    if not found:
+        raise SceneError(f"{path}: none of the {len(frames)} listed image files exists")
+    found.sort(key=lambda pf: natural_key(Path(pf[1]["file_path"]).name))
+    first = read_image(found[0][0])
+    size = (first.shape[1], first.shape[0])
+    Ks = [_intrinsics_from_json(meta, fr, size, path) for _, fr in found]
+    K, dist = Ks[0]
+    for (p, _), (Ki, di) in zip(found, Ks):
+        if not (np.allclose(Ki, K) and np.allclose(di, dist)):
+            raise SceneError(f"{path}: frame {p.name} has different intrinsics; one camera is supported")
+    images = read_images([p for p, _ in found], K, dist)
+    c2w = None
+    if all("transform_matrix" in fr for _, fr in found):
+        c2w = gl_to_cv(np.array([fr["transform_matrix"] for _, fr in found], np.float64))
+    depth = None
+    if all("depth_file_path" in fr for _, fr in found):
+        scale = float(meta.get("depth_unit_scale_factor", 1.0))
+        depth = np.stack([_read_depth(root / fr["depth_file_path"], scale) for _, fr in found])
+    return Scene(images, K, c2w, [p.stem for p, _ in found], [fr["file_path"] for _, fr in found], root, depth,
+                 None, "nerfstudio" if "fl_x" in meta or "fl_x" in found[0][1] else "blender/instant-ngp",
+                 {"source": str(path)})
+
+
+def _read_depth(p: Path, scale: float) -> np.ndarray:
+    import cv2
+
+    if not p.is_file():
+        raise SceneError(f"{p}: depth file is missing")
+    if p.suffix == ".npy":
+        return np.load(p).astype(np.float32)
+    d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if d is None:
+        raise SceneError(f"{p}: cannot be read as a depth image")
+    return d.astype(np.float32) * scale
+
+
+# ----------------------------------------------------------------------------- COLMAP
+
+_COLMAP_MODELS = {0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4), 3: ("RADIAL", 5),
+                  4: ("OPENCV", 8), 5: ("OPENCV_FISHEYE", 8), 6: ("FULL_OPENCV", 12), 7: ("FOV", 5),
+                  8: ("SIMPLE_RADIAL_FISHEYE", 4), 9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12)}
+
+
+def _colmap_K(model: str, prm, src) -> tuple[np.ndarray, np.ndarray]:
+    if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        f, cx, cy = prm[:3]
+        fx = fy = f
+        k = list(prm[3:5]) + [0.0] * (2 - len(prm[3:5]))
+        dist = np.array([k[0], k[1], 0.0, 0.0])
+    elif model in ("PINHOLE", "OPENCV"):
+        fx, fy, cx, cy = prm[:4]
+        dist = np.array(list(prm[4:8]) + [0.0] * (4 - len(prm[4:8])))
+    else:
+        raise SceneError(f"{src}: COLMAP camera model {model} is not supported (use PINHOLE/OPENCV/RADIAL)")
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), dist
+
+
+def _qvec_to_R(q) -> np.ndarray:
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def read_colmap_cameras(folder: Path) -> dict:
+    """cameras.bin or cameras.txt -> {camera_id: (model, width, height, params)}."""
+    cams = {}
+    if (folder / "cameras.bin").is_file():
+        with open(folder / "cameras.bin", "rb") as f:
+            (n,) = struct.unpack("<Q", f.read(8))
+            for _ in range(n):
+                cid, mid, w, h = struct.unpack("<iiQQ", f.read(24))
+                name, npar = _COLMAP_MODELS[mid]
+                cams[cid] = (name, w, h, struct.unpack(f"<{npar}d", f.read(8 * npar)))
+    elif (folder / "cameras.txt").is_file():
+        for line in (folder / "cameras.txt").read_text().splitlines():
+            if line.strip() and not line.startswith("#"):
+                t = line.split()
+                cams[int(t[0])] = (t[1], int(t[2]), int(t[3]), tuple(float(v) for v in t[4:]))
+    else:
+        raise SceneError(f"{folder}: no cameras.bin or cameras.txt")
+    return cams
+
+
+def read_colmap_images(folder: Path) -> list:
+    """images.bin or images.txt -> [(name, qvec, tvec, camera_id)]."""
+    out = []
+    if (folder / "images.bin").is_file():
+        with open(folder / "images.bin", "rb") as f:
+            (n,) = struct.unpack("<Q", f.read(8))
+            for _ in range(n):
+                vals = struct.unpack("<i7di", f.read(64))
+                name = b""
+                while (c := f.read(1)) != b"\x00":
+                    name += c
+                (npts,) = struct.unpack("<Q", f.read(8))
+                f.seek(24 * npts, 1)
+                out.append((name.decode(), np.array(vals[1:5]), np.array(vals[5:8]), vals[8]))
+    elif (folder / "images.txt").is_file():
+        lines = [ln for ln in (folder / "images.txt").read_text().splitlines() if not ln.startswith("#")]
+        for ln in lines[::2]:
+            t = ln.split()
+            if len(t) >= 10:
+                out.append((t[9], np.array([float(v) for v in t[1:5]]), np.array([float(v) for v in t[5:8]]),
+                            int(t[8])))
+    else:
+        raise SceneError(f"{folder}: no images.bin or images.txt (a COLMAP model needs both cameras and images)")
+    return out
+
+
+def read_colmap(model_dir: Path, images_dir: Path | None = None) -> Scene:
+    """A COLMAP sparse model (text or binary) + its images folder -> Scene."""
+    model_dir = Path(model_dir)
+    cams = read_colmap_cameras(model_dir)
+    ims = read_colmap_images(model_dir)
+    if images_dir is None:
+        root = model_dir.parent.parent if model_dir.parent.name == "sparse" else model_dir.parent
+        images_dir = root / "images"
+    ims.sort(key=lambda r: natural_key(r[0]))
+    present = [r for r in ims if (images_dir / r[0]).is_file()]
+    if len(present) < len(ims):
+        warnings.warn(f"{model_dir}: {len(ims) - len(present)} of {len(ims)} images skipped (file missing in "
+                      f"{images_dir})", stacklevel=3)
+    if not present:
+        raise SceneError(f"{images_dir}: none of the {len(ims)} images of the COLMAP model exists")
+    Ks = {cid: _colmap_K(m, prm, model_dir) for cid, (m, _w, _h, prm) in cams.items()}
+    used = {r[3] for r in present}
+    K, dist = Ks[next(iter(used))]
+    for cid in used:
+        if not (np.allclose(Ks[cid][0], K) and np.allclose(Ks[cid][1], dist)):
+            raise SceneError(f"{model_dir}: several different cameras; one camera is supported")
+    images = read_images([images_dir / r[0] for r in present], K, dist)
+    c2w = np.stack([w2c_to_c2w(_qvec_to_R(q), t) for _, q, t, _ in present])
+    return Scene(images, K, c2w, [Path(r[0]).stem for r in present], [r[0] for r in present],
+                 images_dir.parent, None, None, "colmap", {"source": str(model_dir)})
+
+
+# ----------------------------------------------------------------------------- LLFF, Middlebury, Free
+
+
+def read_llff(root: Path) -> Scene:
+    """LLFF ``poses_bounds.npy`` + the first of images, images_2, images_4, images_8 that exists."""
+    pb = np.load(root / "poses_bounds.npy")
+    if pb.ndim != 2 or pb.shape[1] != 17:
+        raise SceneError(f"{root / 'poses_bounds.npy'}: expected N x 17, got {pb.shape}")
+    folders = [root / "images"] + sorted(root.glob("images_*"), key=lambda p: natural_key(p.name))
+    folder = next((f for f in folders if f.is_dir() and _list_images(f)), None)
+    if folder is None:
+        raise SceneError(f"{root}: poses_bounds.npy but no images/ or images_N/ folder")
+    files = _list_images(folder)
+    if len(files) != len(pb):
+        raise SceneError(f"{folder}: {len(files)} images but poses_bounds.npy has {len(pb)} poses")
+    poses = pb[:, :15].reshape(-1, 3, 5)
+    H, W, f = poses[0, :, 4]
+    images = read_images(files)
+    h, w = images.shape[1:3]
+    s = w / W
+    K = np.array([[f * s, 0, w / 2], [0, f * (h / H), h / 2], [0, 0, 1.0]])
+    bds = pb[:, 15:17]
+    return Scene(images, K, llff_to_cv(poses[:, :, :4]), [p.stem for p in files],
+                 [str(p.relative_to(root)) for p in files], root, None,
+                 (float(bds.min()), float(bds.max())), "llff", {"source": str(root / "poses_bounds.npy")})
+
+
+def read_middlebury(par: Path) -> Scene:
+    """Middlebury ``*_par.txt``: ``name k11..k33 r11..r33 t1 t2 t3`` per line (x = K [R|t] X).
+
+    Keeps the listed images that exist, in natural order.  K is taken as given.
+    """
+    root = par.parent
+    rows = []
+    for ln in par.read_text().splitlines()[1:]:
+        t = ln.split()
+        if len(t) == 22 and (root / t[0]).is_file():
+            rows.append(t)
+    if not rows:
+        raise SceneError(f"{par}: none of the listed images exists in {root}")
+    rows.sort(key=lambda t: natural_key(t[0]))
+    vals = np.array([[float(v) for v in t[1:]] for t in rows])
+    Ks, Rs, ts = vals[:, :9].reshape(-1, 3, 3), vals[:, 9:18].reshape(-1, 3, 3), vals[:, 18:21]
+    if not np.allclose(Ks, Ks[0]):
+        raise SceneError(f"{par}: the images have different K; one camera is supported")
+    images = read_images([root / t[0] for t in rows])
+    c2w = np.stack([w2c_to_c2w(R, t) for R, t in zip(Rs, ts)])
+    return Scene(images, Ks[0].copy(), c2w, [Path(t[0]).stem for t in rows], [t[0] for t in rows], root,
+                 None, None, "middlebury", {"source": str(par)})
+
+
+def read_free(root: Path) -> Scene:
+    """Free-Dataset (F2-NeRF) ``cams_meta.npy`` (N x 27) + ``images/``."""
+    meta = np.load(root / "cams_meta.npy")
+    if meta.ndim != 2 or meta.shape[1] != 27:
+        raise SceneError(f"{root / 'cams_meta.npy'}: expected N x 27, got {meta.shape}")
+    files = _list_images(root / "images") if (root / "images").is_dir() else []
+    if len(files) != len(meta):
+        raise SceneError(f"{root / 'images'}: {len(files)} images but cams_meta.npy has {len(meta)} cameras")
+    c2w_gl = np.tile(np.eye(4), (len(meta), 1, 1))
+    c2w_gl[:, :3, :4] = meta[:, :12].reshape(-1, 3, 4)
+    Ks, dist = meta[:, 12:21].reshape(-1, 3, 3), meta[:, 21:25]
+    if not (np.allclose(Ks, Ks[0]) and np.allclose(dist, dist[0])):
+        raise SceneError(f"{root / 'cams_meta.npy'}: the images have different intrinsics; one camera is supported")
+    images = read_images(files, Ks[0], dist[0])
+    bds = meta[:, 25:27]
+    return Scene(images, Ks[0].copy(), gl_to_cv(c2w_gl), [p.stem for p in files],
+                 [str(p.relative_to(root)) for p in files], root, None, (float(bds.min()), float(bds.max())),
+                 "free", {"source": str(root / "cams_meta.npy")})
+
+
+def read_image_folder(folder: Path, fov_deg: float | None) -> Scene:
+    """A plain folder of images (no poses).  K from ``fov_deg`` (horizontal field of view)."""
+    files = _list_images(folder)
+    if fov_deg is None:
+        raise SceneError(f"{folder}: a plain image folder has no intrinsics; pass fov_deg= (horizontal, degrees)")
+    images = read_images(files)
+    h, w = images.shape[1:3]
+    f = 0.5 * w / math.tan(math.radians(fov_deg) / 2)
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    return Scene(images, K, None, [p.stem for p in files], [p.name for p in files], folder, None, None,
+                 "images", {"fov_deg": fov_deg})
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+def detect_format(path) -> str:
+    """Name of the layout found in ``path`` (see the module docstring)."""
+    path = Path(path)
+    if not path.exists():
+        raise SceneError(f"{path}: no such file or folder")
+    if path.is_file():
+        if path.suffix == ".json":
+            return "transforms"
+        if path.name.endswith("_par.txt"):
+            return "middlebury"
+        raise SceneError(f"{path}: not a scene folder or a known file")
+    if (path / "transforms.json").is_file():
+        return "transforms"
+    if any((path / f"transforms_{s}.json").is_file() for s in ("train", "val", "test")):
+        return "blender"
+    if (path / "cams_meta.npy").is_file():
+        return "free"
+    if (path / "poses_bounds.npy").is_file():
+        return "llff"
+    if list(path.glob("*_par.txt")):
+        return "middlebury"
+    for d in (path / "sparse" / "0", path / "sparse", path):
+        if any((d / f"images.{e}").is_file() for e in ("bin", "txt")):
+            return "colmap"
+    if (path / "images").is_dir() or _list_images(path):
+        return "images"
+    raise SceneError(f"{path}: no known scene layout (transforms.json, poses_bounds.npy, cams_meta.npy, "
+                     f"*_par.txt, COLMAP sparse/ or images)")
+
+
+def load_scene(path, *, downscale: float | None = 1, width: int | None = None, split: str = "train",
+               fov_deg: float | None = None) -> Scene:
+    """Read any supported folder -> :class:`Scene` (OpenCV c2w, float32 images in [0,1]).
+
+    ``downscale`` divides the resolution, or ``width`` sets it (K adjusted exactly);
+    ``split`` picks a Blender split; ``fov_deg`` gives K for a plain image folder.
+    """
+    path = Path(path)
+    fmt = detect_format(path)
+    if fmt == "transforms":
+        scene = read_transforms_json(path if path.is_file() else path / "transforms.json")
+    elif fmt == "blender":
+        f = path / f"transforms_{split}.json"
+        if not f.is_file():
+            raise SceneError(f"{f}: split '{split}' not found")
+        scene = read_transforms_json(f)
+        scene.format = "blender"
+    elif fmt == "free":
+        scene = read_free(path)
+    elif fmt == "llff":
+        scene = read_llff(path)
+    elif fmt == "middlebury":
+        scene = read_middlebury(path if path.is_file() else sorted(path.glob("*_par.txt"))[0])
+    elif fmt == "colmap":
+        d = next(d for d in (path / "sparse" / "0", path / "sparse", path)
+                 if any((d / f"images.{e}").is_file() for e in ("bin", "txt")))
+        scene = read_colmap(d)
+    else:
+        scene = read_image_folder(path / "images" if (path / "images").is_dir() else path, fov_deg)
+    return scene.resized(width=width, downscale=None if width is not None else downscale)

@@ -1,0 +1,86 @@
+"""Writers: nerfstudio ``transforms.json`` (the interchange format), COLMAP text, TUM."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .scene import cv_to_gl
+
+
+def save_transforms(path, names, K, c2w, size, *, file_paths=None, depth_paths=None, extra=None) -> Path:
+    """Write a nerfstudio ``transforms.json``.
+
+    names [N] (image stems), K [3,3], c2w [N,4,4] in OpenCV axes (converted to OpenGL here),
+    size (width, height).  ``file_paths`` default to ``images/<name>.png``.
+    The result opens in nerfstudio, instant-ngp and gsplat.
+    """
+    path = Path(path)
+    c2w = np.asarray(c2w, np.float64)
+    if len(c2w) != len(names):
+        raise ValueError(f"{path}: {len(names)} names but {len(c2w)} poses")
+    file_paths = file_paths or [f"images/{n}.png" for n in names]
+    w, h = size
+    out = {"camera_model": "OPENCV", "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]),
+           "cx": float(K[0, 2]), "cy": float(K[1, 2]), "w": int(w), "h": int(h),
+           "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": []}
+    gl = cv_to_gl(c2w)
+    for i, fp in enumerate(file_paths):
+        fr = {"file_path": fp, "transform_matrix": [[float(v) for v in row] for row in gl[i]]}
+        if depth_paths is not None:
+            fr["depth_file_path"] = depth_paths[i]
+        out["frames"].append(fr)
+    if extra:
+        out.update(extra)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
+    return path
+
+
+def _rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
+    """Rotation [3,3] -> unit quaternion (w, x, y, z) with w >= 0."""
+    R = np.asarray(R, np.float64)
+    K = np.array([
+        [R[0, 0] - R[1, 1] - R[2, 2], 0, 0, 0],
+        [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], 0, 0],
+        [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], 0],
+        [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], R[0, 0] + R[1, 1] + R[2, 2]]]) / 3.0
+    vals, vecs = np.linalg.eigh(K)
+    q = vecs[[3, 0, 1, 2], np.argmax(vals)]
+    return -q if q[0] < 0 else q
+
+
+def save_colmap_text(folder, names, K, c2w, size, file_paths=None) -> Path:
+    """Write a COLMAP text model (cameras.txt, images.txt, empty points3D.txt); one PINHOLE camera."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    w, h = size
+    (folder / "cameras.txt").write_text(
+        "# CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]\n"
+        f"1 PINHOLE {int(w)} {int(h)} " + " ".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2])) + "\n")
+    file_paths = file_paths or [f"{n}.png" for n in names]
+    lines = ["# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", "# (empty line of 2D points)"]
+    for i, (P, fp) in enumerate(zip(np.asarray(c2w, np.float64), file_paths)):
+        R = P[:3, :3].T
+        t = -R @ P[:3, 3]
+        q = _rotmat_to_qvec(R)
+        lines.append(f"{i + 1} {' '.join(repr(float(v)) for v in q)} {' '.join(repr(float(v)) for v in t)} 1 "
+                     f"{Path(fp).name}")
+        lines.append("")
+    (folder / "images.txt").write_text("\n".join(lines) + "\n")
+    (folder / "points3D.txt").write_text("# POINT3D_ID X Y Z R G B ERROR TRACK[]\n")
+    return folder
+
+
+def save_tum(path, c2w, timestamps=None) -> Path:
+    """Write a TUM trajectory: ``t tx ty tz qx qy qz qw`` per line (camera centres, c2w rotation)."""
+    path = Path(path)
+    c2w = np.asarray(c2w, np.float64)
+    ts = np.arange(len(c2w), dtype=float) if timestamps is None else timestamps
+    rows = []
+    for t, P in zip(ts, c2w):
+        w, x, y, z = _rotmat_to_qvec(P[:3, :3])
+        rows.append(" ".join(f"{v:.9f}" for v in (t, *P[:3, 3], x, y, z, w)))
+    path.write_text("\n".join(rows) + "\n")
+    return path

@@ -1,0 +1,310 @@
+"""Readers, writers, conventions and the synthetic generator."""
+import filecmp
+import json
+import math
+import struct
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from conftest import shared
+
+from data_tools import SceneError, load_scene, save_transforms
+from data_tools.readers import read_colmap_cameras
+from data_tools.scene import gl_to_cv, llff_to_cv, natural_key
+from data_tools.synth import make_scene, relative_rotation_deg, trajectory, write_synthetic
+from data_tools.writers import save_colmap_text, save_tum
+
+# ----------------------------------------------------------------------------- shared sample data
+
+
+def test_lego_orbit_cameras_look_at_origin():
+    s = load_scene(shared("lego_orbit"))
+    assert len(s) == 25 and s.size == (200, 200)
+    assert s.images.min() >= 0 and s.images.max() <= 1
+    assert s.images[0, 0, 0].min() > 0.99  # RGBA background composited on white
+    C = s.c2w[:, :3, 3]
+    to_origin = -C / np.linalg.norm(C, axis=1, keepdims=True)
+    axis = s.c2w[:, :3, 2]  # OpenCV z = viewing direction
+    ang = np.degrees(np.arccos(np.clip((axis * to_origin).sum(1), -1, 1)))
+    assert ang.max() < 0.5
+    assert np.allclose(np.linalg.norm(C, axis=1), 4.03, atol=0.01)
+    assert s.names[:3] == ["r_0", "r_4", "r_8"]  # natural order
+    assert s.file_paths[0] == "./images/r_0"  # as written in the input
+
+
+def test_middlebury_temple_ring_rotations():
+    s = load_scene(shared("middlebury_templeRing"))
+    assert len(s) == 19 and s.size == (640, 480)
+    rel = np.array([relative_rotation_deg(s.c2w[i], s.c2w[i + 1]) for i in range(18)])
+    assert (np.abs(rel[:17] - 7.66) <= 0.01).all(), rel
+    assert abs(rel[17] - 5.00) <= 0.01
+
+
+def test_llff_fern_intrinsics_match_colmap():
+    root = shared("llff_fern")
+    s = load_scene(root)
+    assert len(s) == 20 and s.size == (504, 378)
+    assert s.K[0, 2] == pytest.approx(252) and s.K[1, 2] == pytest.approx(189)
+    # the COLMAP cameras.bin beside it states the same focal length at full resolution
+    (model, w, h, prm), = read_colmap_cameras(root / "sparse" / "0").values()
+    assert s.K[0, 0] == pytest.approx(prm[0] * 504 / w, rel=1e-3)
+    assert s.bounds is not None and s.bounds[0] < s.bounds[1]
+    # forward-facing: every camera looks roughly the same way
+    z = s.c2w[:, :3, 2]
+    assert (z @ z.mean(0) / np.linalg.norm(z.mean(0))).min() > 0.95
+
+
+def test_downscale_adjusts_K_exactly():
+    s = load_scene(shared("middlebury_templeRing"))
+    d = load_scene(shared("middlebury_templeRing"), width=320)
+    assert d.size == (320, 240)
+    X = np.array([0.01, 0.02, 0.0, 1.0])  # a point near the temple, seen by frame 0
+    def proj(K, P):
+        xc = np.linalg.inv(P) @ X
+        return (K @ xc[:3])[:2] / xc[2]
+    assert np.allclose(proj(d.K, d.c2w[0]), proj(s.K, s.c2w[0]) * 0.5, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- conventions and writers
+
+
+def test_axis_conversions():
+    gl = np.eye(4)
+    gl[:3, 3] = [1, 2, 3]
+    cv = gl_to_cv(gl)
+    assert np.allclose(cv[:3, 1], [0, -1, 0]) and np.allclose(cv[:3, 2], [0, 0, -1])  # y down, z forward
+    # LLFF columns are [down, right, back]
+    llff = np.zeros((1, 3, 4))
+    llff[0, :, 0] = [0, -1, 0]  # down
+    llff[0, :, 1] = [1, 0, 0]  # right
+    llff[0, :, 2] = [0, 0, 1]  # back
+    assert np.allclose(llff_to_cv(llff)[0, :3, :3], np.diag([1, -1, -1]))
+
+
+def test_natural_sort():
+    assert sorted(["img10", "img2", "img1"], key=natural_key) == ["img1", "img2", "img10"]
+
+
+def _write_images(folder, names, size=(40, 30)):
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, n in enumerate(names):
+        im = np.full((size[1], size[0], 3), 20 * i % 255, np.uint8)
+        cv2.imwrite(str(folder / f"{n}.png"), im)
+
+
+def _random_poses(n, seed=0):
+    from ctnerf_lite.ctnerf import se3_exp
+
+    xi = torch.tensor(np.random.default_rng(seed).normal(0, 1, (n, 6)))
+    return se3_exp(xi).numpy()
+
+
+def test_transforms_round_trip(tmp_path):
+    names = [f"f{i}" for i in range(5)]
+    _write_images(tmp_path / "images", names)
+    K = np.array([[50.5, 0, 20.25], [0, 51.5, 15.125], [0, 0, 1]])
+    c2w = _random_poses(5)
+    save_transforms(tmp_path / "transforms.json", names, K, c2w, (40, 30))
+    s = load_scene(tmp_path)
+    assert np.abs(s.c2w - c2w).max() <= 1e-9
+    assert np.array_equal(s.K, K)
+    assert s.names == names
+
+
+def test_colmap_text_round_trip(tmp_path):
+    names = [f"f{i}" for i in range(4)]
+    _write_images(tmp_path / "images", names)
+    K = np.array([[50.0, 0, 20.0], [0, 50.0, 15.0], [0, 0, 1]])
+    c2w = _random_poses(4, seed=1)
+    save_colmap_text(tmp_path / "sparse" / "0", names, K, c2w, (40, 30))
+    s = load_scene(tmp_path)
+    assert s.format == "colmap"
+    assert np.abs(s.c2w - c2w).max() <= 1e-9 and np.allclose(s.K, K)
+
+
+def test_colmap_binary_reader(tmp_path):
+    names = ["a", "b"]
+    _write_images(tmp_path / "images", names)
+    d = tmp_path / "sparse" / "0"
+    d.mkdir(parents=True)
+    with open(d / "cameras.bin", "wb") as f:
+        f.write(struct.pack("<Q", 1) + struct.pack("<iiQQ", 1, 1, 40, 30) + struct.pack("<4d", 50, 51, 20, 15))
+    c2w = _random_poses(2, seed=2)
+    with open(d / "images.bin", "wb") as f:
+        f.write(struct.pack("<Q", 2))
+        from data_tools.writers import _rotmat_to_qvec
+        for i, (n, P) in enumerate(zip(names, c2w)):
+            R = P[:3, :3].T
+            t = -R @ P[:3, 3]
+            f.write(struct.pack("<i7di", i + 1, *_rotmat_to_qvec(R), *t, 1) + f"{n}.png".encode() + b"\x00")
+            f.write(struct.pack("<Q", 1) + struct.pack("<ddq", 1.0, 2.0, -1))
+    s = load_scene(tmp_path)
+    assert np.abs(s.c2w - c2w).max() <= 1e-9 and s.K[1, 1] == 51
+
+
+def test_tum_writer(tmp_path):
+    c2w = _random_poses(3)
+    rows = np.loadtxt(save_tum(tmp_path / "t.txt", c2w))
+    assert rows.shape == (3, 8) and np.allclose(rows[:, 1:4], c2w[:, :3, 3], atol=1e-8)
+    assert np.allclose(np.linalg.norm(rows[:, 4:], axis=1), 1)
+
+
+def test_free_dataset_reader(tmp_path):
+    names = [f"{i:03d}" for i in range(3)]
+    _write_images(tmp_path / "images", names)
+    c2w_cv = _random_poses(3, seed=3)
+    gl = c2w_cv @ np.diag([1.0, -1, -1, 1])
+    K = np.array([[40.0, 0, 20], [0, 40, 15], [0, 0, 1]])
+    meta = np.concatenate([gl[:, :3, :4].reshape(3, 12), np.tile(K.reshape(1, 9), (3, 1)), np.zeros((3, 4)),
+                           np.tile([[0.1, 10.0]], (3, 1))], 1)
+    np.save(tmp_path / "cams_meta.npy", meta)
+    s = load_scene(tmp_path)
+    assert s.format == "free" and np.abs(s.c2w - c2w_cv).max() < 1e-12 and s.bounds == (0.1, 10.0)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def test_missing_folder():
+    with pytest.raises(SceneError, match="no such file or folder"):
+        load_scene("/definitely/not/here")
+
+
+def test_unreadable_image(tmp_path):
+    names = ["a", "b"]
+    _write_images(tmp_path / "images", names)
+    (tmp_path / "images" / "b.png").write_bytes(b"this is not a png")
+    save_transforms(tmp_path / "transforms.json", names, np.eye(3) * 10 + np.diag([0, 0, -9]), _random_poses(2),
+                    (40, 30))
+    with pytest.raises(SceneError, match=r"b\.png: cannot be read as an image"):
+        load_scene(tmp_path)
+
+
+def test_mixed_sizes(tmp_path):
+    _write_images(tmp_path / "images", ["a"], (40, 30))
+    _write_images(tmp_path / "images", ["b"], (42, 30))
+    save_transforms(tmp_path / "transforms.json", ["a", "b"], np.diag([10.0, 10.0, 1.0]), _random_poses(2), (40, 30))
+    with pytest.raises(SceneError, match=r"b\.png: image size 42x30 differs"):
+        load_scene(tmp_path)
+
+
+def test_transforms_without_intrinsics(tmp_path):
+    _write_images(tmp_path / "images", ["a"])
+    (tmp_path / "transforms.json").write_text(json.dumps(
+        {"frames": [{"file_path": "images/a.png", "transform_matrix": np.eye(4).tolist()}]}))
+    with pytest.raises(SceneError, match=r"transforms\.json: no intrinsics"):
+        load_scene(tmp_path)
+
+
+def test_missing_frames_skipped_with_one_warning(tmp_path):
+    _write_images(tmp_path / "images", ["a", "b"])
+    save_transforms(tmp_path / "transforms.json", ["a", "b", "c", "d"], np.diag([10.0, 10.0, 1.0]),
+                    _random_poses(4), (40, 30))
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        s = load_scene(tmp_path)
+    assert len(s) == 2
+    msgs = [str(x.message) for x in w if "skipped" in str(x.message)]
+    assert len(msgs) == 1 and "2 of 4 frames skipped" in msgs[0]
+
+
+def test_plain_folder_needs_fov(tmp_path):
+    _write_images(tmp_path / "images", ["a", "b"])
+    with pytest.raises(SceneError, match="pass fov_deg"):
+        load_scene(tmp_path)
+    s = load_scene(tmp_path, fov_deg=60)
+    assert s.c2w is None and s.K[0, 0] == pytest.approx(20 / math.tan(math.radians(30)))
+
+
+# ----------------------------------------------------------------------------- synthetic generator
+
+
+def _warp_median_diff(imgs, deps, K, c2w, i, j):
+    """Warp frame i into frame j with j's GT depth; median colour difference on non-occluded pixels."""
+    H, W = deps.shape[1:]
+    v, u = np.mgrid[0:H, 0:W]
+    uv = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)
+    Xc = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(K).T * deps[j].reshape(-1, 1)
+    X = Xc @ c2w[j][:3, :3].T + c2w[j][:3, 3]
+    xi = (X - c2w[i][:3, 3]) @ c2w[i][:3, :3]
+    pi = (xi @ K.T)[:, :2] / xi[:, 2:3]
+    mapx, mapy = (pi[:, 0] - 0.5).astype(np.float32), (pi[:, 1] - 0.5).astype(np.float32)
+    col = cv2.remap(imgs[i], mapx.reshape(H, W), mapy.reshape(H, W), cv2.INTER_LINEAR).reshape(-1, 3)
+    zi = cv2.remap(deps[i], mapx.reshape(H, W), mapy.reshape(H, W), cv2.INTER_NEAREST).reshape(-1)
+    ok = (xi[:, 2] > 0) & (pi[:, 0] > 1) & (pi[:, 0] < W - 1) & (pi[:, 1] > 1) & (pi[:, 1] < H - 1)
+    ok &= np.abs(zi - xi[:, 2]) < 0.01 * xi[:, 2]  # not occluded in view i
+    assert ok.mean() > 0.3
+    return float(np.median(np.abs(col[ok] - imgs[j].reshape(-1, 3)[ok]).mean(1)))
+
+
+def test_synthetic_warp_consistency_orbit(orbit_small):
+    imgs, deps, K, c2w = orbit_small
+    for i in (0, 10, 20):
+        assert _warp_median_diff(imgs, deps, K, c2w, i, i + 1) <= 0.03
+
+
+def test_synthetic_warp_consistency_free_large_rotation(free_small):
+    imgs, deps, K, c2w = free_small
+    rel = [relative_rotation_deg(c2w[i], c2w[i + 1]) for i in range(len(c2w) - 1)]
+    i = int(np.argmax(np.array(rel) >= 10))
+    assert rel[i] >= 10
+    assert _warp_median_diff(imgs, deps, K, c2w, i, i + 1) <= 0.03
+
+
+def test_trajectories():
+    orbit = trajectory("orbit", 30)
+    yaw = np.degrees(np.arctan2(orbit[:, 1, 2] * 0 + orbit[:, :3, 2][:, 1], orbit[:, :3, 2][:, 0]))
+    steps = np.diff(np.unwrap(np.radians(yaw)))
+    assert np.degrees(np.abs(steps).sum()) > 340  # a full turn (30 x 12 deg, the last step closes it)
+    free = trajectory("free", 30, seed=0)
+    rel = [relative_rotation_deg(free[i], free[i + 1]) for i in range(29)]
+    assert 3 <= min(rel) and max(rel) <= 20
+    fyaw = np.unwrap(np.arctan2(free[:, :3, 2][:, 1], free[:, :3, 2][:, 0]))
+    assert np.degrees(fyaw.max() - fyaw.min()) >= 180
+    rolls = [abs(np.degrees(np.arcsin(np.clip(P[2, 0], -1, 1)))) for P in free]  # x axis tilt = roll
+    assert max(rolls) > 3
+    fwd = trajectory("forward", 20)
+    z = fwd[:, :3, 2]
+    assert (z @ z.mean(0) / np.linalg.norm(z.mean(0))).min() > 0.97
+
+
+def test_depth_is_exact_z(orbit_small):
+    from data_tools.synth import true_matches
+
+    imgs, deps, K, c2w = orbit_small
+    q = np.array([[10.5, 20.5], [80.5, 60.5], [150.5, 100.5]])
+    _, z, _ = true_matches(q, K, c2w[0], c2w[1])
+    assert np.allclose(z, deps[0][q[:, 1].astype(int), q[:, 0].astype(int)], rtol=1e-6)
+
+
+def test_synthetic_is_deterministic(tmp_path):
+    a = write_synthetic(tmp_path / "a", "free", 3, (40, 30), seed=5)
+    b = write_synthetic(tmp_path / "b", "free", 3, (40, 30), seed=5)
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert len(files) == 7
+    for f in files:
+        assert filecmp.cmp(a / f, b / f, shallow=False), f
+    s = load_scene(a)
+    assert s.depth is not None and s.depth.shape == (3, 30, 40)
+    c = write_synthetic(tmp_path / "c", "free", 3, (40, 30), seed=6)
+    assert not filecmp.cmp(a / "transforms.json", c / "transforms.json", shallow=False)
+
+
+def test_make_scene_matches_written(tmp_path):
+    imgs, deps, K, c2w = make_scene("orbit", 2, (40, 30))
+    s = load_scene(write_synthetic(tmp_path / "s", "orbit", 2, (40, 30)))
+    assert np.abs(s.images - imgs).max() <= 0.5 / 255 + 1e-6
+    assert np.array_equal(s.depth, deps) and np.abs(s.c2w - c2w).max() < 1e-12
+
+
+def test_cli_synth_and_info(tmp_path, capsys):
+    from ctnerf_lite.cli import main
+
+    assert main(["synth", str(tmp_path / "s"), "--frames", "3", "--size", "40x30", "--trajectory", "forward"]) == 0
+    assert main(["info", str(tmp_path / "s")]) == 0
+    out = capsys.readouterr().out
+    assert "frames   : 3" in out and "depth    : yes" in out
+    assert main(["info", str(tmp_path / "nothing")]) == 2

@@ -302,7 +302,7 @@ def trajectory(kind: str, n: int, seed: int = 0) -> np.ndarray:
         return np.stack([look_at(e, LOOK_AT) for e in eyes])
     if kind == "free":
         for _attempt in range(200):
-            mean_step = float(np.clip(250.0 / max(n - 1, 1), 4.0, 13.0))
+            mean_step = float(np.clip(250.0 / max(n - 1, 1), 7.0, 13.0))  # long paths wind around
             steps = rng.uniform(0.45, 1.55, n - 1) * mean_step  # irregular speed (deg of azimuth)
             az = np.radians(np.concatenate([[0.0], np.cumsum(steps)])) + rng.uniform(0, 2 * math.pi)
             u = np.linspace(0, 1, n)

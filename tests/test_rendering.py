@@ -1,0 +1,122 @@
+"""Part 2 of the method: encodings, fields, sampling, volume rendering."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ctnerf_lite.config import get_config
+from ctnerf_lite.ctnerf import (
+    MLPField, SceneBox, TriPlaneField, c2f_weights, composite, distortion_loss, make_field, pixel_rays,
+    positional_encoding, render_image, render_rays, sample_depths,
+)
+
+
+def test_c2f_weights():
+    assert torch.equal(c2f_weights(0.0, 5), torch.zeros(5))
+    assert torch.equal(c2f_weights(5.0, 5), torch.ones(5))
+    w = c2f_weights(2.3, 5)
+    assert torch.allclose(w, torch.tensor([1, 1, (1 - math.cos(math.pi * 0.3)) / 2, 0, 0]))
+    assert (w[:-1] >= w[1:]).all()
+
+
+def test_positional_encoding():
+    x = torch.randn(4, 3)
+    e = positional_encoding(x, 10)
+    assert e.shape == (4, 63)
+    assert torch.allclose(e[:, 3:6], torch.sin(math.pi * x))
+    assert torch.allclose(positional_encoding(x, 10, alpha=10.0), e)
+    e0 = positional_encoding(x, 10, alpha=0.0)
+    assert torch.equal(e0[:, :3], x) and torch.equal(e0[:, 3:], torch.zeros(4, 60))
+
+
+def test_mlp_field_is_the_papers():
+    f = MLPField()
+    assert len(f.layers) == 8 and all(layer.out_features == 128 for layer in f.layers)
+    assert f.layers[4].in_features == 128 + 63  # skip connection into the 5th layer
+    rgb, sigma = f(torch.rand(2, 5, 3), torch.randn(2, 5, 3), None)
+    assert rgb.shape == (2, 5, 3) and sigma.shape == (2, 5) and (sigma >= 0).all()
+
+
+@pytest.mark.parametrize("kind", ["mlp", "triplane"])
+def test_coarse_to_fine_blocks_fine_detail(kind):
+    """At alpha = 0 the finest band / level has no effect on the output and gets no gradient."""
+    f = make_field(get_config("smoke", field=kind))
+    x = torch.rand(64, 3) * 2 - 1
+    d = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
+    rgb, sigma = f(x, d, 0.0)
+    (rgb.sum() + sigma.sum()).backward()
+    if kind == "triplane":
+        assert f.planes[-1].grad.abs().max() == 0 and f.planes[0].grad.abs().max() > 0
+    else:  # perturbing x by half the finest period changes nothing at alpha=0 beyond the identity term
+        xe = positional_encoding(x, 10, 0.0)
+        assert torch.equal(xe[:, 3:], torch.zeros_like(xe[:, 3:]))
+
+
+def test_triplane_is_empty_outside_its_box():
+    f = TriPlaneField((8, 16), 2, 16)
+    _, sigma = f(torch.tensor([[1.5, 0.0, 0.0], [0.0, 0.0, 0.0]]), torch.zeros(2, 3), None)
+    assert sigma[0] == 0 and sigma[1] > 0
+
+
+def test_sample_depths_inverse_depth_spacing():
+    t = sample_depths(3, 16, 1.0, 10.0, stratified=False)
+    disp = 1 / t
+    assert (t[:, 1:] > t[:, :-1]).all() and (t > 1.0).all() and (t < 10.0).all()
+    assert torch.allclose(disp[:, 1:] - disp[:, :-1], (disp[:, 1] - disp[:, 0])[:, None].expand(3, 15), atol=1e-6)
+    ts = sample_depths(1000, 8, 1.0, 10.0, stratified=True, generator=torch.Generator().manual_seed(0))
+    assert (ts >= 1.0).all() and (ts <= 10.0).all() and (ts[:, 1:] >= ts[:, :-1]).all()
+
+
+def test_volume_rendering_of_a_slab_is_analytic():
+    """Constant density sigma between z0 and z1: opacity 1 - exp(-sigma L), depth E[z | hit]."""
+    z0, z1, sig = 2.0, 3.0, 1.7
+    n = 20000
+    t = torch.linspace(0.5, 6.0, n, dtype=torch.float64)[None]
+    mid = t  # sample k covers [t_k, t_{k+1})
+    sigma = ((mid >= z0) & (mid < z1)).double() * sig
+    rgb = torch.ones(1, n, 3, dtype=torch.float64) * torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64)
+    out = composite(sigma, rgb, t, torch.ones(1, dtype=torch.float64))
+    L = z1 - z0
+    op = 1 - math.exp(-sig * L)
+    zexp = z0 + 1 / sig - L * math.exp(-sig * L) / op
+    assert float(out["opacity"]) == pytest.approx(op, abs=2e-4)
+    assert float(out["depth"]) == pytest.approx(zexp, abs=2e-3)
+    assert torch.allclose(out["rgb"][0], torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64) * op, atol=2e-4)
+    # the metric length of a non-unit direction scales the optical thickness
+    out2 = composite(sigma, rgb, t, torch.full((1,), 2.0, dtype=torch.float64))
+    assert float(out2["opacity"]) == pytest.approx(1 - math.exp(-2 * sig * L), abs=2e-4)
+
+
+def test_distortion_loss_matches_brute_force():
+    g = torch.Generator().manual_seed(0)
+    w = torch.rand(4, 12, generator=g)
+    w = w / w.sum(-1, keepdim=True) * 0.9
+    t = sample_depths(4, 12, 1.0, 8.0, stratified=True, generator=g)
+    s = (1 / t - 1) / (1 / 8.0 - 1)
+    ds = torch.cat([s[:, 1:] - s[:, :-1], 1 - s[:, -1:]], -1)
+    brute = (w[:, :, None] * w[:, None, :] * (s[:, :, None] - s[:, None, :]).abs()).sum((1, 2))
+    brute = (brute + (w**2 * ds).sum(-1) / 3).mean()
+    assert torch.allclose(distortion_loss(w, t, 1.0, 8.0), brute, atol=1e-6)
+    # concentrating the weights lowers it
+    w_peak = torch.zeros(1, 12)
+    w_peak[0, 5] = 0.9
+    w_flat = torch.full((1, 12), 0.9 / 12)
+    assert distortion_loss(w_peak, t[:1], 1.0, 8.0) < distortion_loss(w_flat, t[:1], 1.0, 8.0)
+
+
+def test_render_rays_and_image_shapes_and_gradients():
+    f = TriPlaneField((8, 16), 2, 16)
+    box = SceneBox(torch.zeros(3), 4.0)
+    K = torch.tensor([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]])
+    c2w = torch.eye(4)
+    uv = torch.rand(10, 2) * torch.tensor([16.0, 12.0])
+    o, d = pixel_rays(uv, c2w, K)
+    out = render_rays(f, o, d, box, 0.5, 6.0, 16)
+    assert out["rgb"].shape == (10, 3) and out["depth"].shape == (10,) and out["weights"].shape == (10, 16)
+    assert ((out["depth"] >= 0.5) & (out["depth"] <= 6.0)).all()
+    out["rgb"].sum().backward()
+    assert all(p.grad is not None for p in f.planes)
+    img = render_image(f, c2w, K, 16, 12, box, 0.5, 6.0, 16)
+    assert img["rgb"].shape == (12, 16, 3) and img["depth"].shape == (12, 16)
+    assert np.isfinite(img["depth"].numpy()).all()

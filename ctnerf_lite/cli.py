@@ -52,6 +52,141 @@ def cmd_demo(a) -> int:
     return 0
 
 
+def _parse_value(v: str):
+    import json
+
+    try:
+        return json.loads(v)
+    except json.JSONDecodeError:
+        return v
+
+
+def config_from_args(a):
+    from ctnerf_lite.config import get_config
+
+    over = {"method": a.method, "matcher": a.matcher, "test_every": a.test_every, "device": a.device,
+            "seed": a.seed}
+    for flag, field in (("no_reproj", "use_reproj"), ("no_tracking", "use_tracking"), ("no_window", "use_window"),
+                        ("no_global", "use_global")):
+        if getattr(a, flag):
+            over[field] = False
+    for name in ("edges", "track_init", "init_rot"):
+        if getattr(a, name) is not None:
+            over[name] = getattr(a, name)
+    for kv in a.set or []:
+        k, _, v = kv.partition("=")
+        val = _parse_value(v)
+        over[k] = tuple(val) if isinstance(val, list) else val
+    return get_config(a.preset, **over)
+
+
+def write_outputs(out: Path, scene, res, cfg, metrics=None):
+    """transforms.json (every frame), log.jsonl, config.json, metrics.json."""
+    import json
+
+    from data_tools import save_transforms
+
+    save_transforms(out / "transforms.json", scene.names, scene.K, res.c2w, scene.size, file_paths=scene.file_paths,
+                    extra={"ctnerf": {"units": "median depth of the first frames = 1", "train": res.train,
+                                      "test": res.test, "method": cfg.method, "preset": cfg.preset}})
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    (out / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in res.log))
+    if metrics is not None:
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+
+
+def evaluate_poses(res, gt_c2w) -> dict:
+    """Pose errors of every frame (Sim(3)-aligned on the training frames' centres)."""
+    import numpy as np
+
+    from ctnerf_lite.ctnerf import align_sim3, pose_errors
+
+    sim = align_sim3(res.c2w[res.train], gt_c2w[res.train])
+    err = pose_errors(res.c2w, gt_c2w, align=sim)
+    tr = np.array(res.train)
+    te = np.array(res.test, dtype=int)
+    return {"frames": len(res.c2w), "rot_mean_deg": err["rot_mean"], "trans_mean": err["trans_mean"],
+            "trans_rel": err["trans_rel"], "extent": err["extent"],
+            "rot_mean_train_deg": float(err["rot_deg"][tr].mean()),
+            "rot_mean_test_deg": float(err["rot_deg"][te].mean()) if len(te) else None,
+            "rot_max_deg": float(err["rot_deg"].max()),
+            "rot_deg": [round(float(v), 4) for v in err["rot_deg"]],
+            "trans": [round(float(v), 5) for v in err["trans"]]}
+
+
+def cmd_run(a) -> int:
+    import json
+    import os
+    import time
+
+    import numpy as np
+    import torch
+
+    from ctnerf_lite.ctnerf import run
+    from ctnerf_lite.matchers import cached_match, upsample_factor
+    from data_tools import load_scene
+
+    cfg = config_from_args(a)
+    out = Path(a.out)
+    ck = out / "checkpoint.pt"
+    resume_state = None
+    if ck.is_file():
+        if not a.resume:
+            print(f"error: {out} already holds a run; pass --resume to continue it or choose another --out",
+                  file=sys.stderr)
+            return 2
+        resume_state = torch.load(ck, map_location="cpu", weights_only=False)
+        saved = resume_state["config"]
+        diff = {k: (saved.get(k), v) for k, v in cfg.to_dict().items() if saved.get(k) != v and k != "device"}
+        if diff:
+            print(f"error: --resume with different settings than the checkpoint: {diff}", file=sys.stderr)
+            return 2
+        print(f"resuming from {ck} (frame {resume_state['done_frames']}, "
+              f"{'finished' if resume_state['finished'] else 'in progress'})")
+    full = load_scene(a.data)
+    if a.max_frames:
+        full = full.subset(slice(0, a.max_frames))
+    scene = full.resized(width=a.width, downscale=None if a.width else a.downscale)
+    out.mkdir(parents=True, exist_ok=True)
+    sx = scene.size[0] / full.size[0]
+    print(f"{len(scene)} frames at {scene.size[0]}x{scene.size[1]} (matching at {full.size[0]}x{full.size[1]}"
+          f"{' x' + str(upsample_factor(full.size[0], cfg.match_upsample_below)) if upsample_factor(full.size[0], cfg.match_upsample_below) > 1 else ''}), "
+          f"preset {cfg.preset}, method {cfg.method}; poses in the data are used for evaluation only")
+    cache = out / "matches"
+
+    def matcher(i, j):
+        kw = {"upsample_below": cfg.match_upsample_below} if cfg.matcher in ("sift", "dense", "lightglue") else {}
+        q, p, c = cached_match(full.images[i], full.images[j], cfg.matcher, cache_dir=cache, **kw)
+        return q * sx, p * sx, c
+
+    def checkpoint(state):
+        tmp = ck.with_suffix(".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, ck)
+        (out / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in state["log"]))
+
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    t0 = time.perf_counter()
+    try:
+        res = run(scene.images, scene.K, cfg, matcher, resume_state=resume_state, checkpoint_fn=checkpoint,
+                  gt_depth=scene.depth)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the last checkpoint is {ck}; continue with --resume", file=sys.stderr)
+        return 130
+    secs = time.perf_counter() - t0
+    metrics = {"seconds": round(secs, 1)}
+    if scene.c2w is not None:
+        metrics.update(evaluate_poses(res, scene.c2w))
+    write_outputs(out, scene, res, cfg, metrics)
+    msg = f"done in {secs:.0f} s: {len(res.c2w)} poses -> {out / 'transforms.json'}"
+    if scene.c2w is not None:
+        msg += (f"\nvs ground truth (Sim(3)-aligned): mean rotation error {metrics['rot_mean_deg']:.2f} deg, "
+                f"mean centre error {100 * metrics['trans_rel']:.2f} % of the trajectory extent")
+    print(msg)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="ctnerf-lite", description="CT-NeRF: incremental NeRF and poses from RGB only")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -67,6 +202,28 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("path")
     i.add_argument("--downscale", type=float, default=1)
     i.set_defaults(fn=cmd_info)
+    r = sub.add_parser("run", help="estimate every pose and a field from the images of DATA (RGB only)")
+    r.add_argument("data")
+    r.add_argument("--out", required=True)
+    r.add_argument("--preset", default="lite", choices=["smoke", "lite", "paper_nerfbuster", "paper_free"])
+    r.add_argument("--method", default="ctnerf", choices=["ctnerf", "barf", "cf-nerf"])
+    r.add_argument("--no-reproj", action="store_true", help="ablation: photometric loss only")
+    r.add_argument("--no-tracking", action="store_true", help="ablation: skip the tracking stage")
+    r.add_argument("--no-window", action="store_true", help="ablation: skip window BA")
+    r.add_argument("--no-global", action="store_true", help="ablation: skip global BA")
+    r.add_argument("--matcher", default="sift", choices=["sift", "dense", "lightglue", "roma"])
+    r.add_argument("--edges", choices=["neighbors", "near", "loop"], default=None)
+    r.add_argument("--track-init", choices=["previous", "pnp"], default=None)
+    r.add_argument("--init-rot", choices=["fixed", "essential"], default=None)
+    r.add_argument("--test-every", type=int, default=8, help="hold out every n-th frame (0: none)")
+    r.add_argument("--device", default="cpu")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--downscale", type=float, default=1)
+    r.add_argument("--width", type=int, default=None)
+    r.add_argument("--max-frames", type=int, default=None)
+    r.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    r.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override any config field")
+    r.set_defaults(fn=cmd_run)
     d = sub.add_parser("demo", help="the main job on the embedded default scene")
     d.add_argument("--out", default="runs/demo")
     d.set_defaults(fn=cmd_demo)

@@ -41,10 +41,12 @@ class Config:
     # --- rendering ---------------------------------------------------------------------------
     n_samples: int = 32
     """Samples per ray (stratified in inverse depth between near and far)."""
-    near: float = 0.5
-    """Near bound of z-depth along the optical axis (scene units) when the data gives none."""
-    far: float = 20.0
-    """Far bound of z-depth (scene units) when the data gives none."""
+    near: float = 0.15
+    """Near bound of z-depth in the run's units (the first frames' median depth is 1)."""
+    far: float = 6.0
+    """Far bound of z-depth in the run's units."""
+    box_radius: float = 3.0
+    """Half-size of the field's box in the run's units, centred one unit in front of the first camera."""
     batch_rays: int = 512
     """Photometric rays per iteration."""
     white_bg: bool = False
@@ -91,6 +93,28 @@ class Config:
     """Coarse-to-fine alpha (fraction of full frequency) held during the incremental stages."""
     c2f_post: tuple = (0.1, 0.5)
     """Fractions of post optimisation over which alpha ramps to full (BARF's barf_c2f)."""
+    lr_pose_track: float = 1e-2
+    """Pose learning rate during tracking (only the new pose moves)."""
+    method: str = "ctnerf"
+    """'ctnerf' (the paper), 'barf' (all frames at once from identity) or 'cf-nerf' (incremental, photometric)."""
+    use_reproj: bool = True
+    """Use the reprojection loss (False: the --no-reproj ablation)."""
+    use_tracking: bool = True
+    """Run the tracking stage (False: --no-tracking)."""
+    use_window: bool = True
+    """Run window BA (False: --no-window)."""
+    use_global: bool = True
+    """Run global BA (False: --no-global)."""
+    edges: str = "near"
+    """Reprojection edges: 'neighbors' (the paper), 'near' (+ frames i-2, i-3 when matched), 'loop' (+ keyframes)."""
+    min_edge_matches: int = 30
+    """Verified matches an extra edge (near / loop) needs to be used."""
+    track_init: str = "pnp"
+    """Start of tracking: 'previous' (P_{i-1}, the paper) or 'pnp' (PnP-RANSAC on rendered depth)."""
+    init_rot: str = "essential"
+    """Rotations of the first frames: 'fixed' (identity, the paper) or 'essential' (from the essential matrix)."""
+    test_every: int = 8
+    """Hold out every n-th frame (frames 7, 15, 23, ... for 8) as test views; 0 = none."""
     # --- run ---------------------------------------------------------------------------------
     seed: int = 0
     """Random seed (runs on CPU are deterministic for a given seed)."""

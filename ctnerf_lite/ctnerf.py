@@ -18,6 +18,8 @@ along the optical axis and pi^-1(q, P, K, z(q)) is the rendered surface point.
 from __future__ import annotations
 
 import math
+import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -542,6 +544,515 @@ def reprojection_loss(field, q, p, conf, c2w1, c2w2, K, box: SceneBox, near, far
                     generator=generator)["depth"]
     p_hat = reproject(q, z, c2w1, c2w2, K)
     return reprojection_error(p_hat, p, conf, cap), p_hat, z
+
+
+# =============================================================================================
+# 4  Optimisation: init, tracking, window BA, global BA, post
+# =============================================================================================
+
+
+class Poses(nn.Module):
+    """Camera poses as fixed bases with se(3) updates: c2w_k = base_k @ exp(xi_k).  base [N,4,4], xi [N,6]."""
+
+    def __init__(self, n: int):
+        super().__init__()
+        self.register_buffer("base", torch.eye(4).repeat(n, 1, 1))
+        self.xi = nn.Parameter(torch.zeros(n, 6))
+
+    def forward(self, idx=None) -> torch.Tensor:
+        """c2w [len(idx), 4, 4] (all frames when idx is None)."""
+        if idx is None:
+            return compose_update(self.base, self.xi)
+        return compose_update(self.base[idx], self.xi[idx])
+
+    @torch.no_grad()
+    def fold(self):
+        """Move the updates into the bases (keeps xi small between stages)."""
+        self.base.copy_(self())
+        self.xi.zero_()
+
+    @torch.no_grad()
+    def set(self, k: int, c2w: torch.Tensor):
+        self.base[k] = c2w.to(self.base)
+        self.xi[k] = 0
+
+
+@dataclass
+class Result:
+    """What a run returns: a pose for every input frame, the field and the log."""
+
+    c2w: np.ndarray  # [N, 4, 4] estimated camera-to-world, OpenCV axes, run units
+    field: nn.Module
+    log: list  # one dict per stage
+    train: list  # frame indices used for training
+    test: list  # held-out frame indices (posed by test-time tracking)
+    box: SceneBox
+    near: float
+    far: float
+    cfg: object
+    edges: list  # (i, j, n_matches) used by the reprojection loss
+
+
+def split_frames(n: int, test_every: int):
+    """Held-out frames are every test_every-th one counted from 1 (7, 15, ... for 8) so frame 0 trains."""
+    test = [i for i in range(n) if test_every and (i + 1) % test_every == 0]
+    return [i for i in range(n) if i not in test], test
+
+
+def _pair_tensors(q, p, c, scale=1.0):
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+    return t(q) * scale, t(p) * scale, t(c)
+
+
+def essential_init(q, p, K: np.ndarray):
+    """Relative pose of camera 2 in camera 1's frame from matches (USAC_MAGSAC essential matrix).
+
+    Returns (c2w_2 [4,4] with unit baseline, median triangulated depth in camera 1, inliers) or None.
+    """
+    import cv2
+
+    if len(q) < 8:
+        return None
+    a, b = np.ascontiguousarray(q - 0.5), np.ascontiguousarray(p - 0.5)  # OpenCV pixel coordinates
+    E, inl = cv2.findEssentialMat(a, b, K, cv2.USAC_MAGSAC, 0.999, 1.0)
+    if E is None or E.shape != (3, 3):
+        return None
+    n, R, t, mask = cv2.recoverPose(E, a, b, K, mask=inl.copy())
+    m = mask.ravel() > 0
+    if n < 8:
+        return None
+    P1 = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = K @ np.hstack([R, t])
+    X = cv2.triangulatePoints(P1, P2, a[m].T, b[m].T)
+    z = X[2] / X[3]
+    z = z[np.isfinite(z) & (z > 0)]
+    if len(z) < 8:
+        return None
+    c2w = np.eye(4)
+    c2w[:3, :3] = R.T
+    c2w[:3, 3] = (-R.T @ t).ravel()
+    return c2w, float(np.median(z)), int(m.sum())
+
+
+def pnp_init(X: np.ndarray, p: np.ndarray, K: np.ndarray, reproj_px: float = 2.0):
+    """Camera pose from 3D points X [M,3] (world) seen at pixels p [M,2] (PnP-RANSAC + LM refinement).
+
+    -> (c2w [4,4], n_inliers) or None.
+    """
+    import cv2
+
+    if len(X) < 6:
+        return None
+    obj, img = np.ascontiguousarray(X, np.float64), np.ascontiguousarray(p - 0.5, np.float64)
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=300, reprojectionError=reproj_px,
+                                             confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inl is None or len(inl) < 6:
+        return None
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    R, _ = cv2.Rodrigues(rvec)
+    c2w = np.eye(4)
+    c2w[:3, :3] = R.T
+    c2w[:3, 3] = (-R.T @ tvec).ravel()
+    return c2w, len(inl)
+
+
+class Optimiser:
+    """The CT-NeRF schedule over one image sequence (paper §3.3-3.5).
+
+    images [N,H,W,3] (training resolution), K [3,3], cfg: Config, matcher(i, j) -> (q, p, conf) in
+    training-resolution pixels.  The stages are methods named after the paper's concepts.
+    """
+
+    def __init__(self, images, K, cfg, matcher, callback=None, gt_depth=None):
+        self.cfg = cfg
+        self.dev = torch.device(cfg.device)
+        self.images = torch.as_tensor(np.asarray(images), dtype=torch.float32, device=self.dev)
+        self.N, self.H, self.W = self.images.shape[:3]
+        self.K = torch.as_tensor(np.asarray(K), dtype=torch.float32, device=self.dev)
+        self.K_np = np.asarray(K, np.float64)
+        self.matcher = matcher
+        self.callback = callback
+        self.gt_depth = gt_depth  # diagnostics only (never a training signal)
+        torch.manual_seed(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.field = make_field(cfg).to(self.dev)
+        self.field_opt = torch.optim.Adam(self.field.parameters(), cfg.lr_field)
+        self.poses = Poses(self.N).to(self.dev)
+        self.box = SceneBox(torch.tensor([0.0, 0.0, 1.0]), cfg.box_radius)
+        self.near, self.far = cfg.near, cfg.far
+        self.train, self.test = split_frames(self.N, cfg.test_every)
+        self.pairs: dict = {}  # (i, j) -> (q, p, conf) tensors, i < j
+        self.edges: list = []  # [(i, j)] used in the reprojection loss
+        self.test_edges: list = []  # edges from held-out frames to training frames (test-time posing only)
+        self.active: list = []  # training frames added so far
+        self.done_frames = 0  # how many frames of the sequence have been processed
+        self.log: list = []
+        self.stage_count = 0
+        self.finished = False
+
+    # ------------------------------------------------------------------ correspondences
+    def pair(self, i: int, j: int):
+        """Matches of frames (i, j) with M_sparse selection; cached in memory (and on disk by the matcher)."""
+        key = (min(i, j), max(i, j))
+        if key not in self.pairs:
+            q, p, c = self.matcher(*key)
+            q, p, c = select_sparse(q, p, c, self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed)
+            self.pairs[key] = _pair_tensors(q, p, c)
+        q, p, c = self.pairs[key]
+        return (q, p, c) if (i, j) == key else (p, q, c)
+
+    def add_edges(self, i: int, into: list | None = None):
+        """Edges from new frame i to earlier training frames, following cfg.edges (appended to ``into``)."""
+        into = self.edges if into is None else into
+        prev = [k for k in self.active if k < i]
+        if not prev:
+            return
+        cands = [prev[-1]]
+        if self.cfg.edges in ("near", "loop"):
+            cands += prev[-3:-1][::-1]
+        if self.cfg.edges == "loop":
+            cands += [k for k in prev[:-3] if k % 4 == 0]
+        for n, k in enumerate(cands):
+            q, _, _ = self.pair(k, i)
+            if n == 0:
+                if len(q) == 0:
+                    warnings.warn(f"frame {i}: no correspondences with frame {k}; it is tracked by the "
+                                  f"photometric loss alone", stacklevel=2)
+                    continue
+                into.append((k, i))
+            elif len(q) >= self.cfg.min_edge_matches:
+                into.append((k, i))
+
+    # ------------------------------------------------------------------ losses
+    def alpha_incremental(self):
+        return self.cfg.c2f_incremental * self.field.levels
+
+    def losses(self, frames: list, alpha, photo_frames=None, reproj: bool = True, edge_set=None):
+        """L_photo over rays of ``photo_frames`` (default ``frames``) + L_rp over edges inside ``frames``.
+
+        ``edge_set`` replaces the training edges (held-out frames use their own, which never train the field).
+        """
+        cfg = self.cfg
+        pf = photo_frames if photo_frames is not None else frames
+        fi, uv, (r, c) = random_pixels(self.N, self.W, self.H, cfg.batch_rays, self.gen, pf)
+        c2w = self.poses(fi)
+        o, d = pixel_rays(uv, c2w, self.K)
+        out = render_rays(self.field, o, d, self.box, self.near, self.far, cfg.n_samples, alpha, True, cfg.white_bg,
+                          self.gen)
+        l_photo = photometric_loss(out["rgb"], self.images[fi, r, c])
+        loss = l_photo + regularisers(self.field, out, self.near, self.far, cfg)
+        l_rp = torch.zeros(())
+        fs = set(frames)
+        edges = [e for e in (self.edges if edge_set is None else edge_set) if e[0] in fs and e[1] in fs]
+        if reproj and cfg.use_reproj and cfg.reproj_weight > 0 and edges:
+            both = [(a, b) for a, b in edges] + [(b, a) for a, b in edges]  # both directions of each edge
+            drawn = draw_correspondences([self.pair(a, b) for a, b in both], cfg.n_s_total, self.gen)
+            qs, ps, cs, i1, i2 = [], [], [], [], []
+            for (a, b), (q, p, cc) in zip(both, drawn):
+                if len(q):
+                    qs.append(q), ps.append(p), cs.append(cc)
+                    i1.append(torch.full((len(q),), a)), i2.append(torch.full((len(q),), b))
+            if qs:
+                q, p, cc = torch.cat(qs), torch.cat(ps), torch.cat(cs)
+                P1, P2 = self.poses(torch.cat(i1)), self.poses(torch.cat(i2))
+                l_rp, _, _ = reprojection_loss(self.field, q, p, cc, P1, P2, self.K, self.box, self.near, self.far,
+                                               cfg.n_samples, alpha, cfg.reproj_cap, self.gen)
+                loss = loss + cfg.reproj_weight * l_rp
+        return loss, float(l_photo.detach()), float(l_rp.detach())
+
+    def _optimise(self, name: str, frame: int, iters: int, pose_frames: list, loss_frames: list, train_field: bool,
+                  lr_pose: float, fix_rot=(), photo_frames=None, alpha=None, lr_decay=None, alpha_ramp=None,
+                  edge_set=None):
+        """Generic stage: Adam on the poses of ``pose_frames`` (frame 0 is the gauge) and, if asked, the field."""
+        t0 = time.perf_counter()
+        self.poses.fold()
+        movable = [k for k in pose_frames if k != 0 or self.cfg.method == "barf"]
+        pose_opt = torch.optim.Adam([self.poses.xi], lr_pose) if movable else None
+        mask = torch.zeros(self.N, 6, device=self.dev)
+        mask[movable] = 1
+        for k in fix_rot:
+            mask[k, 3:] = 0
+        for p in self.field.parameters():
+            p.requires_grad_(train_field)
+        lp = lr = float("nan")
+        for it in range(iters):
+            a = alpha if alpha_ramp is None else alpha_ramp(it / max(iters - 1, 1))
+            if lr_decay is not None:
+                f_lr, p_lr = lr_decay(it / max(iters - 1, 1))
+                for g in self.field_opt.param_groups:
+                    g["lr"] = f_lr
+                if pose_opt:
+                    for g in pose_opt.param_groups:
+                        g["lr"] = p_lr
+            loss, lp, lr = self.losses(loss_frames, a, photo_frames, edge_set=edge_set)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"NaN/inf loss at frame {frame}, stage {name}, iteration {it} "
+                                         f"(photometric {lp}, reprojection {lr}); the last checkpoint is intact")
+            if train_field:
+                self.field_opt.zero_grad(set_to_none=True)
+            if pose_opt:
+                pose_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if pose_opt:
+                self.poses.xi.grad.mul_(mask)
+                pose_opt.step()
+            if train_field:
+                self.field_opt.step()
+        for p in self.field.parameters():
+            p.requires_grad_(True)
+        self.poses.fold()
+        entry = {"frame": frame, "stage": name, "iterations": iters, "photo": lp, "reproj": lr,
+                 "seconds": round(time.perf_counter() - t0, 3)}
+        entry.update(self.depth_diagnostic(frame))
+        self.log.append(entry)
+        self.stage_count += 1
+        if self.callback:
+            self.callback(entry, self)
+        return entry
+
+    @torch.no_grad()
+    def depth_diagnostic(self, frame: int) -> dict:
+        """Rendered-depth error at matched pixels of ``frame`` (relative, up to the run's scale), when GT depth exists.
+
+        The run's scale is fixed by comparing medians; a diagnostic only.
+        """
+        if self.gt_depth is None or frame not in self.active:
+            return {}
+        qs = [self.pair(a, b)[0] for a, b in self.edges if a == frame][:2] + \
+             [self.pair(b, a)[0] for a, b in self.edges if b == frame][:2]
+        if not qs:
+            return {}
+        q = torch.cat(qs)[:512]
+        o, d = pixel_rays(q, self.poses([frame] * len(q)), self.K)
+        z = render_rays(self.field, o, d, self.box, self.near, self.far, self.cfg.n_samples, self.alpha_incremental(),
+                        False)["depth"].cpu().numpy()
+        ij = np.clip(np.floor(q.cpu().numpy()).astype(int), 0, [self.W - 1, self.H - 1])
+        gt = self.gt_depth[frame][ij[:, 1], ij[:, 0]]
+        s = np.median(gt) / max(np.median(z), 1e-9)
+        return {"depth_err_matched": float(np.median(np.abs(z * s - gt) / gt))}
+
+    # ------------------------------------------------------------------ the stages
+    def initialise(self):
+        """Init on the first N_init training frames: translations (and the field) optimised, rotations fixed."""
+        cfg = self.cfg
+        init = self.train[:cfg.n_init]
+        self.active = list(init)
+        scale = 1.0
+        # the run's unit: the median depth of the first pair's triangulated matches (RGB only)
+        q, p, c = self.pair(init[0], init[1])
+        first = essential_init(q.numpy(), p.numpy(), self.K_np) if len(q) >= 8 else None
+        if first is not None:
+            scale = 1.0 / first[1]
+        prev = torch.eye(4)
+        for n, k in enumerate(init[1:], 1):
+            q, p, c = self.pair(init[n - 1], k)
+            rel = essential_init(q.numpy(), p.numpy(), self.K_np)
+            c2w = prev.clone()
+            if rel is not None:
+                R_rel = torch.tensor(rel[0][:3, :3], dtype=torch.float32)
+                t_rel = torch.tensor(rel[0][:3, 3], dtype=torch.float32) * scale
+                if cfg.init_rot == "essential":
+                    c2w[:3, :3] = prev[:3, :3] @ R_rel
+                c2w[:3, 3] = prev[:3, 3] + prev[:3, :3] @ t_rel
+            self.poses.set(k, c2w)
+            prev = c2w
+        for k in init[1:]:
+            self.add_edges(k)
+        self.done_frames = init[-1] + 1
+        self._optimise("init", init[-1], cfg.beta_init, init, init, True, cfg.lr_pose, fix_rot=init,
+                       alpha=self.alpha_incremental())
+
+    def initial_pose(self, i: int, edges=None) -> torch.Tensor:
+        """P_i's start: P_{i-1} (paper) or PnP-RANSAC against rendered depth of matched pixels of earlier frames."""
+        prev = max(k for k in self.active if k < i)
+        start = self.poses([prev])[0].detach()
+        if self.cfg.track_init != "pnp":
+            return start
+        Xs, ps = [], []
+        for a, b in (self.edges if edges is None else edges):
+            if b != i:
+                continue
+            q, p, _ = self.pair(a, b)
+            if len(q) == 0:
+                continue
+            with torch.no_grad():
+                Pa = self.poses([a] * len(q))
+                o, d = pixel_rays(q, Pa, self.K)
+                z = render_rays(self.field, o, d, self.box, self.near, self.far, self.cfg.n_samples,
+                                self.alpha_incremental(), False)["depth"]
+            Xs.append((o + z[:, None] * d).numpy())
+            ps.append(p.numpy())
+        if not Xs:
+            return start
+        res = pnp_init(np.concatenate(Xs), np.concatenate(ps), self.K_np)
+        if res is None:
+            return start
+        c2w = torch.tensor(res[0], dtype=torch.float32)
+        # keep PnP only when it is plausible (not a flip far from the previous pose)
+        if rotation_error_deg(c2w[:3, :3].numpy(), start[:3, :3].numpy()) > 45:
+            return start
+        return c2w
+
+    def track_frame(self, i: int, iters: int | None = None, lr: float | None = None):
+        """Tracking: only P_i moves, the field is frozen; E = {I_prev, I_i}."""
+        cfg = self.cfg
+        prevs = sorted({a for a, b in self.edges if b == i})
+        E = prevs + [i]
+        return self._optimise("track", i, cfg.beta_track if iters is None else iters, [i], E, False,
+                              lr or cfg.lr_pose_track, photo_frames=[i], alpha=self.alpha_incremental())
+
+    def window_ba(self, i: int):
+        """Window BA: the last N_window training poses and the field."""
+        W = self.active[-self.cfg.n_window:]
+        return self._optimise("window", i, self.cfg.beta_window, W, W, True, self.cfg.lr_pose,
+                              alpha=self.alpha_incremental())
+
+    def global_ba(self, i: int):
+        """Global BA: every training pose so far and the field."""
+        return self._optimise("global", i, self.cfg.beta_global, self.active, self.active, True, self.cfg.lr_pose,
+                              alpha=self.alpha_incremental())
+
+    def add_frame(self, i: int):
+        """One incremental step for frame i (a held-out frame is only tracked, not trained on)."""
+        cfg = self.cfg
+        if i in self.test:
+            self.pose_test_frame(i)
+            self.done_frames = i + 1
+            return
+        self.add_edges(i)
+        self.poses.set(i, self.initial_pose(i))
+        self.active.append(i)
+        if cfg.use_tracking:
+            self.track_frame(i)
+        if cfg.use_window and cfg.method != "cf-nerf":
+            self.window_ba(i)
+        if cfg.use_global:
+            self.global_ba(i)
+        self.done_frames = i + 1
+
+    # held-out frames: posed against the frozen field, never trained on
+    def pose_test_frame(self, i: int, iters: int | None = None, alpha="incremental"):
+        """Test-time pose optimisation of held-out frame i: PnP start (as for training frames), then only P_i
+        moves under its photometric loss and its matches to training frames; the field is frozen."""
+        edges = [e for e in self.test_edges if e[1] == i]
+        if not edges:
+            self.add_edges(i, into=self.test_edges)
+            edges = [e for e in self.test_edges if e[1] == i]
+        self.poses.set(i, self.initial_pose(i, edges))
+        E = sorted({a for a, _ in edges}) + [i]
+        return self._optimise("track_test", i, 2 * self.cfg.beta_track if iters is None else iters, [i], E, False,
+                              self.cfg.lr_pose_track, photo_frames=[i], edge_set=edges,
+                              alpha=self.alpha_incremental() if alpha == "incremental" else alpha)
+
+    def post_optimise(self):
+        """Post optimisation: all training frames; lrs decay exponentially; coarse-to-fine alpha ramps up (BARF)."""
+        cfg = self.cfg
+        (f0, f1), (p0, p1) = cfg.lr_field_post, cfg.lr_pose_post
+        a0 = self.alpha_incremental()
+        s0, s1 = cfg.c2f_post
+        L = self.field.levels
+        ramp = lambda u: a0 + (L - a0) * min(max((u - s0) / max(s1 - s0, 1e-9), 0.0), 1.0)  # noqa: E731
+        decay = lambda u: (f0 * (f1 / f0) ** u, p0 * (p1 / p0) ** u)  # noqa: E731
+        self._optimise("post", self.N - 1, cfg.beta_post, self.active, self.active, True, p0, lr_decay=decay,
+                       alpha_ramp=ramp)
+        for i in self.test:  # test-time pose optimisation against the final field
+            self.pose_test_frame(i, alpha=None)
+        self.finished = True
+
+    def barf(self):
+        """BARF's recipe in this harness: all training frames at once from identity, photometric only, c2f ramp."""
+        cfg = self.cfg
+        self.active = list(self.train)
+        n = len(self.train)
+        iters = cfg.beta_init + (n - cfg.n_init) * (cfg.beta_track + cfg.beta_window + cfg.beta_global) + cfg.beta_post
+        L = self.field.levels
+        s0, s1 = cfg.c2f_post
+        ramp = lambda u: L * min(max((u - s0) / max(s1 - s0, 1e-9), 0.0), 1.0)  # noqa: E731
+        (f0, f1), (p0, p1) = cfg.lr_field_post, cfg.lr_pose_post
+        decay = lambda u: (f0 * (f1 / f0) ** u, p0 * (p1 / p0) ** u)  # noqa: E731
+        self._optimise("barf", self.N - 1, iters, self.train, self.train, True, p0, lr_decay=decay, alpha_ramp=ramp)
+        for i in self.test:
+            self.pose_test_frame(i, alpha=None)
+        self.done_frames = self.N
+        self.finished = True
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        return {"field": self.field.state_dict(), "field_opt": self.field_opt.state_dict(),
+                "poses": self.poses.state_dict(), "pairs": self.pairs, "edges": self.edges, "active": self.active,
+                "test_edges": self.test_edges,
+                "done_frames": self.done_frames, "log": self.log, "stage_count": self.stage_count,
+                "finished": self.finished, "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
+                "config": self.cfg.to_dict()}
+
+    def load_state_dict(self, s: dict):
+        self.field.load_state_dict(s["field"])
+        self.field_opt.load_state_dict(s["field_opt"])
+        self.poses.load_state_dict(s["poses"])
+        self.pairs, self.edges, self.active = s["pairs"], [tuple(e) for e in s["edges"]], list(s["active"])
+        self.test_edges = [tuple(e) for e in s["test_edges"]]
+        self.done_frames, self.log, self.stage_count = s["done_frames"], list(s["log"]), s["stage_count"]
+        self.finished = s["finished"]
+        self.gen.set_state(s["gen"])
+        torch.set_rng_state(s["torch_rng"])
+
+    def result(self) -> Result:
+        return Result(self.poses().detach().cpu().double().numpy(), self.field, self.log, list(self.train),
+                      list(self.test), self.box, self.near, self.far, self.cfg,
+                      [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges])
+
+
+def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint_fn=None, callback=None,
+        gt_depth=None, progress: bool = True) -> Result:
+    """The whole method: init -> for each frame: track -> window BA -> global BA -> post.
+
+    images [N,H,W,3] in [0,1], K [3,3], cfg a Config, matcher(i, j) -> (q [M,2], p [M,2], conf [M]).
+    ``checkpoint_fn(state)`` is called after every added frame and at the end; ``resume_state`` continues
+    from such a state.  ``callback(entry, optimiser)`` is called after every stage.  ``gt_depth``
+    [N,H,W] enables the rendered-depth diagnostic in the log (never used for training).
+    """
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    n = len(images)
+    train, _ = split_frames(n, cfg.test_every)
+    if len(train) < cfg.n_init + 1:
+        raise ValueError(f"too few frames: {n} given ({len(train)} for training after holding out every "
+                         f"{cfg.test_every}th); CT-NeRF needs at least N_init + 1 = {cfg.n_init + 1} training frames")
+    opt = Optimiser(images, K, cfg, matcher, callback, gt_depth)
+    if resume_state is not None:
+        opt.load_state_dict(resume_state)
+    if opt.finished:
+        return opt.result()
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=n, desc=f"{cfg.method} ({cfg.preset})", disable=not progress, initial=opt.done_frames)
+
+    def post_stage(entry, o):
+        bar.set_postfix(stage=entry["stage"], photo=f"{entry['photo']:.4f}", rp=f"{entry['reproj']:.2f}")
+        if callback:
+            callback(entry, o)
+
+    opt.callback = post_stage
+    if cfg.method == "barf":
+        opt.barf()
+        bar.update(n - bar.n)
+    else:
+        if opt.done_frames == 0:
+            opt.initialise()
+            bar.update(opt.done_frames - bar.n)
+            if checkpoint_fn:
+                checkpoint_fn(opt.state_dict())
+        for i in range(opt.done_frames, n):
+            opt.add_frame(i)
+            bar.update(1)
+            if checkpoint_fn:
+                checkpoint_fn(opt.state_dict())
+        opt.post_optimise()
+    bar.close()
+    if checkpoint_fn:
+        checkpoint_fn(opt.state_dict())
+    return opt.result()
 
 
 # =============================================================================================

@@ -64,7 +64,7 @@ class Config:
     """Weight of the reprojection loss against the photometric loss."""
     reproj_cap: float = 0.0
     """Cap on |p' - p| per match in pixels (0 = the paper's plain L1)."""
-    match_upsample_below: int = 320
+    match_upsample_below: int = 480
     """Match at 2x (or more) when the image is narrower than this many pixels."""
     # --- the incremental schedule ------------------------------------------------------------
     n_init: int = 3
@@ -83,8 +83,8 @@ class Config:
     """Iterations of post optimisation."""
     lr_field: float = 1e-2
     """Field learning rate during the incremental stages (Adam)."""
-    lr_pose: float = 3e-3
-    """Pose learning rate during the incremental stages (Adam on se(3) updates)."""
+    lr_pose: float = 5e-4
+    """Pose learning rate in window / global BA (Adam on se(3) updates; Adam moves ~lr per step, so keep it small)."""
     lr_field_post: tuple = (1e-2, 1e-3)
     """Field learning rate at the start and end of post optimisation (exponential decay)."""
     lr_pose_post: tuple = (3e-3, 1e-5)
@@ -93,8 +93,8 @@ class Config:
     """Coarse-to-fine alpha (fraction of full frequency) held during the incremental stages."""
     c2f_post: tuple = (0.1, 0.5)
     """Fractions of post optimisation over which alpha ramps to full (BARF's barf_c2f)."""
-    lr_pose_track: float = 1e-2
-    """Pose learning rate during tracking (only the new pose moves)."""
+    lr_pose_track: float = 1e-3
+    """Pose learning rate during tracking (only the new pose moves; it starts close when track_init='pnp')."""
     method: str = "ctnerf"
     """'ctnerf' (the paper), 'barf' (all frames at once from identity) or 'cf-nerf' (incremental, photometric)."""
     use_reproj: bool = True
@@ -107,7 +107,7 @@ class Config:
     """Run global BA (False: --no-global)."""
     edges: str = "near"
     """Reprojection edges: 'neighbors' (the paper), 'near' (+ frames i-2, i-3 when matched), 'loop' (+ keyframes)."""
-    min_edge_matches: int = 30
+    min_edge_matches: int = 20
     """Verified matches an extra edge (near / loop) needs to be used."""
     track_init: str = "pnp"
     """Start of tracking: 'previous' (P_{i-1}, the paper) or 'pnp' (PnP-RANSAC on rendered depth)."""
@@ -140,7 +140,7 @@ class Config:
 PRESETS: dict[str, Config] = {
     # seconds: notebooks and tests on 2 CPU cores
     "smoke": Config(preset="smoke", plane_res=(16, 32, 64), plane_channels=4, decoder_width=32, n_samples=32,
-                    batch_rays=256, beta_init=120, beta_track=20, beta_window=15, beta_global=20, beta_post=150,
+                    batch_rays=256, beta_init=300, beta_track=30, beta_window=25, beta_global=30, beta_post=200,
                     n_m=2000),
     # a CPU run: 30 frames at 160x120 in minutes
     "lite": Config(preset="lite"),
@@ -148,12 +148,12 @@ PRESETS: dict[str, Config] = {
     "paper_nerfbuster": Config(preset="paper_nerfbuster", field="mlp", n_samples=128, batch_rays=1024,
                                beta_init=2000, beta_track=100, beta_window=200, beta_global=500,
                                beta_post=200_000, lr_field=1e-3, lr_field_post=(1e-3, 1e-4),
-                               c2f_incremental=0.3, device="cuda"),
+                               lr_pose=3e-3, lr_pose_track=3e-3, c2f_incremental=0.3, device="cuda"),
     # the paper's settings (GPU): Free-Dataset scenes
     "paper_free": Config(preset="paper_free", field="mlp", n_samples=128, batch_rays=1024,
                          beta_init=4000, beta_track=200, beta_window=400, beta_global=900,
                          beta_post=200_000, lr_field=1e-3, lr_field_post=(1e-3, 1e-4),
-                         c2f_incremental=0.3, device="cuda"),
+                         lr_pose=3e-3, lr_pose_track=3e-3, c2f_incremental=0.3, device="cuda"),
 }
 
 

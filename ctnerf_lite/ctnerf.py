@@ -685,6 +685,8 @@ class Optimiser:
         self.pairs: dict = {}  # (i, j) -> (q, p, conf) tensors, i < j
         self.edges: list = []  # [(i, j)] used in the reprojection loss
         self.test_edges: list = []  # edges from held-out frames to training frames (test-time posing only)
+        self.init_info: dict = {}  # frame -> how its pose was started
+        self.step_callback = None  # step_callback(stage, frame, iteration, photo, reproj, optimiser) per iteration
         self.active: list = []  # training frames added so far
         self.done_frames = 0  # how many frames of the sequence have been processed
         self.log: list = []
@@ -799,11 +801,15 @@ class Optimiser:
                 pose_opt.step()
             if train_field:
                 self.field_opt.step()
+            if self.step_callback:
+                self.step_callback(name, frame, it, lp, lr, self)
         for p in self.field.parameters():
             p.requires_grad_(True)
         self.poses.fold()
         entry = {"frame": frame, "stage": name, "iterations": iters, "photo": lp, "reproj": lr,
                  "seconds": round(time.perf_counter() - t0, 3)}
+        if name in ("track", "track_test") and frame in self.init_info:
+            entry["init"] = self.init_info[frame]
         entry.update(self.depth_diagnostic(frame))
         self.log.append(entry)
         self.stage_count += 1
@@ -868,7 +874,9 @@ class Optimiser:
         prev = max(k for k in self.active if k < i)
         start = self.poses([prev])[0].detach()
         if self.cfg.track_init != "pnp":
+            self.init_info[i] = "previous"
             return start
+        self.init_info[i] = "previous (no matches)"
         Xs, ps = [], []
         for a, b in (self.edges if edges is None else edges):
             if b != i:
@@ -887,11 +895,14 @@ class Optimiser:
             return start
         res = pnp_init(np.concatenate(Xs), np.concatenate(ps), self.K_np)
         if res is None:
+            self.init_info[i] = f"previous (PnP failed on {sum(len(x) for x in Xs)} points)"
             return start
         c2w = torch.tensor(res[0], dtype=torch.float32)
         # keep PnP only when it is plausible (not a flip far from the previous pose)
         if rotation_error_deg(c2w[:3, :3].numpy(), start[:3, :3].numpy()) > 45:
+            self.init_info[i] = "previous (PnP implausible)"
             return start
+        self.init_info[i] = f"pnp ({res[1]}/{sum(len(x) for x in Xs)} inliers)"
         return c2w
 
     def track_frame(self, i: int, iters: int | None = None, lr: float | None = None):
@@ -923,6 +934,9 @@ class Optimiser:
         self.add_edges(i)
         self.poses.set(i, self.initial_pose(i))
         self.active.append(i)
+        if self.callback:
+            self.callback({"frame": i, "stage": "start", "init": self.init_info.get(i), "iterations": 0,
+                           "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}, self)
         if cfg.use_tracking:
             self.track_frame(i)
         if cfg.use_window and cfg.method != "cf-nerf":

@@ -57,8 +57,8 @@ def upsample_factor(width: int, below: int = 320) -> int:
 # ----------------------------------------------------------------------------- sift
 
 
-def match_sift(img1, img2, ratio: float = 0.8, ransac_px: float = 1.0, upsample_below: int = 320,
-               contrast: float = 0.01, mutual: bool = True):
+def match_sift(img1, img2, ratio: float = 0.8, ransac_px: float = 1.0, upsample_below: int = 480,
+               contrast: float = 0.005, mutual: bool = True):
     """SIFT + ratio test + mutual NN + MAGSAC.  -> q [M,2], p [M,2], conf [M] = 1 - d1/d2."""
     import cv2
 

@@ -1,0 +1,164 @@
+"""Part 4: the incremental schedule, checkpoints and resume, bad input, the CLI contract."""
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from ctnerf_lite.config import get_config
+from ctnerf_lite.ctnerf import pose_errors, run, split_frames
+from ctnerf_lite.matchers import match
+from data_tools import load_scene
+from data_tools.synth import make_scene, write_synthetic
+
+
+@pytest.fixture(scope="module")
+def orbit96():
+    """The default 30-frame orbit (~12 deg steps) at 96x72."""
+    return make_scene("orbit", 30, (96, 72))
+
+
+def _matcher(images, cfg):
+    return lambda i, j: match(images[i], images[j], cfg.matcher, upsample_below=cfg.match_upsample_below)
+
+
+TINY = dict(beta_init=40, beta_track=6, beta_window=6, beta_global=6, beta_post=20, batch_rays=128, n_samples=16)
+
+
+def test_split_frames():
+    train, test = split_frames(17, 8)
+    assert test == [7, 15] and 0 in train and len(train) == 15
+    assert split_frames(5, 0) == ([0, 1, 2, 3, 4], [])
+
+
+def test_smoke_recovers_12_frames(orbit96):
+    imgs, _, K, c2w = orbit96
+    cfg = get_config("smoke")
+    res = run(imgs[:12], K, cfg, _matcher(imgs, cfg), progress=False)
+    assert res.c2w.shape == (12, 4, 4) and np.isfinite(res.c2w).all()
+    err = pose_errors(res.c2w, c2w[:12])
+    assert err["rot_mean"] <= 5.0 and err["trans_rel"] <= 0.05, (err["rot_mean"], err["trans_rel"])
+    assert 7 in res.test  # the held-out frame got a pose too
+    assert err["rot_deg"][7] <= 5.0
+    stages = [e["stage"] for e in res.log]
+    assert stages[0] == "init" and {"track", "window", "global", "post", "track_test"} <= set(stages)
+
+
+def test_resume_is_exact_and_finished_runs_are_not_redone(orbit96):
+    imgs, _, K, _ = orbit96
+    cfg = get_config("smoke", **TINY, test_every=0)
+    images = imgs[:7]
+    states = []
+    full = run(images, K, cfg, _matcher(imgs, cfg), checkpoint_fn=lambda s: states.append(s), progress=False)
+
+    class Killed(Exception):
+        pass
+
+    saved = []
+
+    def dies_after_frame_4(state):
+        saved.append(state)
+        if state["done_frames"] == 5:
+            raise Killed
+
+    with pytest.raises(Killed):
+        run(images, K, cfg, _matcher(imgs, cfg), checkpoint_fn=dies_after_frame_4, progress=False)
+    state = torch.load(_roundtrip(saved[-1]), weights_only=False)  # as if read back from checkpoint.pt
+    resumed = run(images, K, cfg, _matcher(imgs, cfg), resume_state=state, progress=False)
+    assert np.allclose(resumed.c2w, full.c2w, atol=1e-6)
+    n_log = len(states[-1]["log"])
+    again = run(images, K, cfg, _matcher(imgs, cfg), resume_state=states[-1], progress=False)
+    assert len(again.log) == n_log and np.allclose(again.c2w, full.c2w)
+
+
+def _roundtrip(state):
+    import io
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    buf.seek(0)
+    return buf
+
+
+def test_deterministic_for_a_seed(orbit96):
+    imgs, _, K, _ = orbit96
+    cfg = get_config("smoke", **TINY, test_every=0)
+    a = run(imgs[:5], K, cfg, _matcher(imgs, cfg), progress=False)
+    b = run(imgs[:5], K, cfg, _matcher(imgs, cfg), progress=False)
+    assert np.array_equal(a.c2w, b.c2w)
+
+
+def test_too_few_frames(orbit96):
+    imgs, _, K, _ = orbit96
+    with pytest.raises(ValueError, match="too few frames"):
+        run(imgs[:3], K, get_config("smoke"), _matcher(imgs, get_config("smoke")), progress=False)
+
+
+def test_frame_without_correspondences_is_tracked_photometrically(orbit96):
+    imgs, _, K, _ = orbit96
+    images = imgs[:6].copy()
+    images[4] = 0.0  # a black frame: no features at all
+    cfg = get_config("smoke", **TINY, test_every=0)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        res = run(images, K, cfg, _matcher(images, cfg), progress=False)
+    msgs = [str(x.message) for x in w if "no correspondences" in str(x.message)]
+    assert any("frame 4" in m and "photometric loss alone" in m for m in msgs)
+    assert np.isfinite(res.c2w).all() and res.c2w.shape == (6, 4, 4)
+
+
+def test_nan_loss_is_a_clear_error(orbit96):
+    imgs, _, K, _ = orbit96
+    images = imgs[:5].copy()
+    images[1, 10:20] = np.nan
+    cfg = get_config("smoke", **TINY, test_every=0)
+    with pytest.raises(FloatingPointError, match="NaN/inf loss at frame .* stage init"):
+        run(images, K, cfg, _matcher(imgs, cfg), progress=False)
+
+
+def test_baselines_and_ablations_run(orbit96):
+    imgs, _, K, _ = orbit96
+    for over in (dict(method="barf"), dict(method="cf-nerf"), dict(use_reproj=False), dict(use_tracking=False),
+                 dict(edges="loop", track_init="previous", init_rot="fixed")):
+        cfg = get_config("smoke", **TINY, test_every=0, **over)
+        res = run(imgs[:5], K, cfg, _matcher(imgs, cfg), progress=False)
+        assert np.isfinite(res.c2w).all()
+        stages = {e["stage"] for e in res.log}
+        if over.get("method") == "barf":
+            assert stages == {"barf"}
+        if over.get("method") == "cf-nerf":
+            assert "window" not in stages and all(e["reproj"] == 0 for e in res.log)
+        if over.get("use_tracking") is False:
+            assert "track" not in stages
+
+
+def test_cli_run_contract(tmp_path, capsys):
+    from ctnerf_lite.cli import main
+
+    data = write_synthetic(tmp_path / "data", "orbit", 10, (64, 48))
+    out = tmp_path / "out"
+    args = ["run", str(data), "--out", str(out), "--preset", "smoke", "--max-frames", "9"]
+    args += [f"--set={k}={v}" for k, v in TINY.items()]
+    assert main(args) == 0
+    for f in ("transforms.json", "checkpoint.pt", "log.jsonl", "config.json", "metrics.json"):
+        assert (out / f).is_file(), f
+    tj = json.loads((out / "transforms.json").read_text())
+    src = json.loads((data / "transforms.json").read_text())
+    assert [f["file_path"] for f in tj["frames"]] == [f["file_path"] for f in src["frames"][:9]]
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert {"frame", "stage", "iterations", "photo", "reproj", "seconds"} <= set(log[0])
+    assert json.loads((out / "config.json").read_text())["beta_init"] == TINY["beta_init"]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"] == 9 and len(metrics["rot_deg"]) == 9
+    # the written poses open as a scene (images resolved next to the data)
+    (out / "images").symlink_to(data / "images")
+    est = load_scene(out)
+    assert est.c2w.shape == (9, 4, 4)
+    # a second run into the same folder needs --resume; with it, a finished run is not redone
+    assert main(args) == 2
+    capsys.readouterr()
+    assert main(args + ["--resume"]) == 0
+    assert "finished" in capsys.readouterr().out
+    # resuming with other settings is refused
+    assert main(args + ["--resume", "--set=beta_post=99"]) == 2

@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 
-from ctnerf_lite.matchers import MatcherUnavailable, match
 from ctnerf_lite.ctnerf import select_sparse
+from ctnerf_lite.matchers import MatcherUnavailable, match
 from data_tools.synth import make_scene, true_matches
 
 
@@ -39,7 +39,8 @@ def main():
     ap.add_argument("--trajectory", default="orbit")
     ap.add_argument("--methods", nargs="+", default=["sift", "dense", "lightglue"])
     a = ap.parse_args()
-    print(f"synthetic {a.trajectory}, {a.frames} frames, consecutive pairs; kept = after select_sparse (N_m=10000, t_m=0.2)")
+    print(f"synthetic {a.trajectory}, {a.frames} frames, consecutive pairs; "
+          f"kept = after select_sparse (N_m=10000, t_m=0.2)")
     print(f"{'size':>8s} {'method':>10s} {'kept/pair':>10s} {'<=2px':>7s} {'<=1px':>7s} {'occl':>6s} "
           f"{'worst pair <=2px':>17s} {'ms/pair':>8s}")
     for sz in a.sizes:

@@ -34,7 +34,7 @@ def cmd_info(a) -> int:
 
 
 def cmd_demo(a) -> int:
-    """The README's main job on the embedded default scene."""
+    """The README's main job: the default synthetic scene, its contact sheet, then CT-NeRF (lite) on it."""
     from ctnerf_lite.viz import contact_sheet
     from data_tools import load_scene
     from data_tools.synth import write_synthetic
@@ -49,7 +49,10 @@ def cmd_demo(a) -> int:
     sheet = out / "contact_sheet.png"
     contact_sheet(scene.images, 6, scene.names, sheet)
     print(f"contact sheet: {sheet}")
-    return 0
+    args = ["run", str(data), "--out", str(out / "ctnerf"), "--preset", a.preset]
+    if (out / "ctnerf" / "checkpoint.pt").is_file():
+        args.append("--resume")
+    return main(args)
 
 
 def _parse_value(v: str):
@@ -149,9 +152,10 @@ def cmd_run(a) -> int:
     scene = full.resized(width=a.width, downscale=None if a.width else a.downscale)
     out.mkdir(parents=True, exist_ok=True)
     sx = scene.size[0] / full.size[0]
+    up = upsample_factor(full.size[0], cfg.match_upsample_below)
     print(f"{len(scene)} frames at {scene.size[0]}x{scene.size[1]} (matching at {full.size[0]}x{full.size[1]}"
-          f"{' x' + str(upsample_factor(full.size[0], cfg.match_upsample_below)) if upsample_factor(full.size[0], cfg.match_upsample_below) > 1 else ''}), "
-          f"preset {cfg.preset}, method {cfg.method}; poses in the data are used for evaluation only")
+          f"{f' x{up}' if up > 1 else ''}), preset {cfg.preset}, method {cfg.method}; "
+          f"poses in the data are used for evaluation only")
     cache = out / "matches"
 
     def matcher(i, j):
@@ -226,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(fn=cmd_run)
     d = sub.add_parser("demo", help="the main job on the embedded default scene")
     d.add_argument("--out", default="runs/demo")
+    d.add_argument("--preset", default="lite", choices=["smoke", "lite"])
     d.set_defaults(fn=cmd_demo)
     return ap
 

@@ -105,7 +105,7 @@ class Config:
     """Run window BA (False: --no-window)."""
     use_global: bool = True
     """Run global BA (False: --no-global)."""
-    edges: str = "near"
+    edges: str = "loop"
     """Reprojection edges: 'neighbors' (the paper), 'near' (+ frames i-2, i-3 when matched), 'loop' (+ keyframes)."""
     min_edge_matches: int = 20
     """Verified matches an extra edge (near / loop) needs to be used."""

@@ -234,9 +234,11 @@ def match_lightglue(img1, img2, n_features: int = 2048, upsample_below: int = 32
         ta, tb = prep(a), prep(b)
         fa = disk(ta, n_features, pad_if_not_divisible=True)[0]
         fb = disk(tb, n_features, pad_if_not_divisible=True)[0]
-        sz = lambda t: torch.tensor([[t.shape[-1], t.shape[-2]]], dtype=torch.float32)  # noqa: E731
-        out = lg({"image0": {"keypoints": fa.keypoints[None], "descriptors": fa.descriptors[None], "image_size": sz(ta)},
-                  "image1": {"keypoints": fb.keypoints[None], "descriptors": fb.descriptors[None], "image_size": sz(tb)}})
+        def side(f, t):
+            size = torch.tensor([[t.shape[-1], t.shape[-2]]], dtype=torch.float32)
+            return {"keypoints": f.keypoints[None], "descriptors": f.descriptors[None], "image_size": size}
+
+        out = lg({"image0": side(fa, ta), "image1": side(fb, tb)})
     m = out["matches"][0]
     sc = out["scores"][0]
     q = (fa.keypoints[m[:, 0]].numpy() + 0.5) / s  # DISK keypoints sit at integer pixel centres

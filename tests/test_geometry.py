@@ -5,7 +5,16 @@ import torch
 from kornia.geometry.liegroup import So3
 
 from ctnerf_lite.ctnerf import (
-    align_sim3, backproject, compose_update, pixel_grid, pixel_rays, pose_errors, project, se3_exp, skew, so3_exp,
+    align_sim3,
+    backproject,
+    compose_update,
+    pixel_grid,
+    pixel_rays,
+    pose_errors,
+    project,
+    se3_exp,
+    skew,
+    so3_exp,
     so3_log,
 )
 

@@ -7,8 +7,18 @@ import torch
 
 from ctnerf_lite.config import get_config
 from ctnerf_lite.ctnerf import (
-    MLPField, SceneBox, TriPlaneField, c2f_weights, composite, distortion_loss, make_field, pixel_rays,
-    positional_encoding, render_image, render_rays, sample_depths,
+    MLPField,
+    SceneBox,
+    TriPlaneField,
+    c2f_weights,
+    composite,
+    distortion_loss,
+    make_field,
+    pixel_rays,
+    positional_encoding,
+    render_image,
+    render_rays,
+    sample_depths,
 )
 
 

@@ -3,7 +3,13 @@ import numpy as np
 import torch
 
 from ctnerf_lite.ctnerf import (
-    SceneBox, TriPlaneField, compose_update, draw_correspondences, reproject, reprojection_error, reprojection_loss,
+    SceneBox,
+    TriPlaneField,
+    compose_update,
+    draw_correspondences,
+    reproject,
+    reprojection_error,
+    reprojection_loss,
     select_sparse,
 )
 from data_tools.synth import true_matches

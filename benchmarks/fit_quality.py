@@ -1,6 +1,6 @@
 """Field fitted with ground-truth poses on the synthetic orbit: held-out PSNR and depth error.  Prints a table.
 
-    python benchmarks/fit_quality.py [--preset smoke] [--size 96x72] [--iters 1000]
+    python benchmarks/fit_quality.py [--preset smoke] [--size 96x72] [--iters 2000]
 """
 import argparse
 import time
@@ -17,7 +17,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--preset", default="smoke")
     ap.add_argument("--size", default="96x72")
-    ap.add_argument("--iters", type=int, default=1000)
+    ap.add_argument("--iters", type=int, default=2000)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)

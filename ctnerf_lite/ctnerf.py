@@ -747,7 +747,8 @@ class Optimiser:
         l_rp = torch.zeros(())
         fs = set(frames)
         edges = [e for e in (self.edges if edge_set is None else edge_set) if e[0] in fs and e[1] in fs]
-        if reproj and cfg.use_reproj and cfg.reproj_weight > 0 and edges:
+        photometric_only = cfg.method in ("barf", "cf-nerf")  # the baselines' recipes use no correspondences
+        if reproj and cfg.use_reproj and not photometric_only and cfg.reproj_weight > 0 and edges:
             both = [(a, b) for a, b in edges] + [(b, a) for a, b in edges]  # both directions of each edge
             drawn = draw_correspondences([self.pair(a, b) for a, b in both], cfg.n_s_total, self.gen)
             qs, ps, cs, i1, i2 = [], [], [], [], []
@@ -959,17 +960,28 @@ class Optimiser:
                               self.cfg.lr_pose_track, photo_frames=[i], edge_set=edges,
                               alpha=self.alpha_incremental() if alpha == "incremental" else alpha)
 
+    def post_schedules(self, alpha0: float):
+        """BARF-style schedules over progress u in [0, 1]: alpha ramps from alpha0 to all levels over
+        cfg.c2f_post; field and pose learning rates decay exponentially between their post values."""
+        cfg = self.cfg
+        (f0, f1), (p0, p1) = cfg.lr_field_post, cfg.lr_pose_post
+        s0, s1 = cfg.c2f_post
+        L = self.field.levels
+
+        def ramp(u):
+            return alpha0 + (L - alpha0) * min(max((u - s0) / max(s1 - s0, 1e-9), 0.0), 1.0)
+
+        def decay(u):
+            return f0 * (f1 / f0) ** u, p0 * (p1 / p0) ** u
+
+        return ramp, decay
+
     def post_optimise(self):
         """Post optimisation: all training frames; lrs decay exponentially; coarse-to-fine alpha ramps up (BARF)."""
         cfg = self.cfg
-        (f0, f1), (p0, p1) = cfg.lr_field_post, cfg.lr_pose_post
-        a0 = self.alpha_incremental()
-        s0, s1 = cfg.c2f_post
-        L = self.field.levels
-        ramp = lambda u: a0 + (L - a0) * min(max((u - s0) / max(s1 - s0, 1e-9), 0.0), 1.0)  # noqa: E731
-        decay = lambda u: (f0 * (f1 / f0) ** u, p0 * (p1 / p0) ** u)  # noqa: E731
-        self._optimise("post", self.N - 1, cfg.beta_post, self.active, self.active, True, p0, lr_decay=decay,
-                       alpha_ramp=ramp)
+        ramp, decay = self.post_schedules(self.alpha_incremental())
+        self._optimise("post", self.N - 1, cfg.beta_post, self.active, self.active, True, cfg.lr_pose_post[0],
+                       lr_decay=decay, alpha_ramp=ramp)
         for i in self.test:  # test-time pose optimisation against the final field
             self.pose_test_frame(i, alpha=None)
         self.finished = True
@@ -980,12 +992,9 @@ class Optimiser:
         self.active = list(self.train)
         n = len(self.train)
         iters = cfg.beta_init + (n - cfg.n_init) * (cfg.beta_track + cfg.beta_window + cfg.beta_global) + cfg.beta_post
-        L = self.field.levels
-        s0, s1 = cfg.c2f_post
-        ramp = lambda u: L * min(max((u - s0) / max(s1 - s0, 1e-9), 0.0), 1.0)  # noqa: E731
-        (f0, f1), (p0, p1) = cfg.lr_field_post, cfg.lr_pose_post
-        decay = lambda u: (f0 * (f1 / f0) ** u, p0 * (p1 / p0) ** u)  # noqa: E731
-        self._optimise("barf", self.N - 1, iters, self.train, self.train, True, p0, lr_decay=decay, alpha_ramp=ramp)
+        ramp, decay = self.post_schedules(0.0)
+        self._optimise("barf", self.N - 1, iters, self.train, self.train, True, cfg.lr_pose_post[0], lr_decay=decay,
+                       alpha_ramp=ramp)
         for i in self.test:
             self.pose_test_frame(i, alpha=None)
         self.done_frames = self.N

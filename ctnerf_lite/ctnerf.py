@@ -1052,7 +1052,8 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
     bar = tqdm(total=n, desc=f"{cfg.method} ({cfg.preset})", disable=not progress, initial=opt.done_frames)
 
     def post_stage(entry, o):
-        bar.set_postfix(stage=entry["stage"], photo=f"{entry['photo']:.4f}", rp=f"{entry['reproj']:.2f}")
+        if entry["stage"] != "start":  # 'start' announces a new frame's initial pose, before any loss
+            bar.set_postfix(stage=entry["stage"], photo=f"{entry['photo']:.4f}", rp=f"{entry['reproj']:.2f}")
         if callback:
             callback(entry, o)
 

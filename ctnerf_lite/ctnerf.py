@@ -474,15 +474,6 @@ def fit_field(images: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor, cfg, box
     return field, hist
 
 
-def sample_image(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """Bilinear colour lookup at continuous pixel coordinates (+0.5 centres).  img [H,W,C], uv [M,2] -> [M,C]."""
-    H, W = img.shape[:2]
-    g = torch.stack([uv[:, 0] / W * 2 - 1, uv[:, 1] / H * 2 - 1], -1)[None, None]  # align_corners=False
-    out = F.grid_sample(img.permute(2, 0, 1)[None], g.to(img.dtype), mode="bilinear", padding_mode="border",
-                        align_corners=False)
-    return out[0, :, 0].T
-
-
 # =============================================================================================
 # 3  Reprojection loss
 # =============================================================================================
@@ -599,9 +590,9 @@ def split_frames(n: int, test_every: int):
     return [i for i in range(n) if i not in test], test
 
 
-def _pair_tensors(q, p, c, scale=1.0):
-    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
-    return t(q) * scale, t(p) * scale, t(c)
+def _pair_tensors(q, p, c):
+    """numpy matches -> float32 tensors (q [M,2], p [M,2], conf [M])."""
+    return tuple(torch.as_tensor(np.asarray(a), dtype=torch.float32) for a in (q, p, c))
 
 
 def essential_init(q, p, K: np.ndarray):

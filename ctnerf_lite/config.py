@@ -108,7 +108,9 @@ class Config:
     edges: str = "loop"
     """Reprojection edges: 'neighbors' (the paper), 'near' (+ frames i-2, i-3 when matched), 'loop' (+ keyframes)."""
     min_edge_matches: int = 20
-    """Verified matches an extra edge (near / loop) needs to be used."""
+    """Verified matches an extra edge to frame i-2 or i-3 needs to be used."""
+    min_loop_matches: int = 20
+    """Verified matches a loop edge (to an older keyframe) needs to be used."""
     track_init: str = "pnp"
     """Start of tracking: 'previous' (P_{i-1}, the paper) or 'pnp' (PnP-RANSAC on rendered depth)."""
     init_rot: str = "essential"

@@ -706,6 +706,7 @@ class Optimiser:
             cands += prev[-3:-1][::-1]
         if self.cfg.edges == "loop":
             cands += [k for k in prev[:-3] if k % 4 == 0]
+        near = set(prev[-3:])
         for n, k in enumerate(cands):
             q, _, _ = self.pair(k, i)
             if n == 0:
@@ -714,7 +715,7 @@ class Optimiser:
                                   f"photometric loss alone", stacklevel=2)
                     continue
                 into.append((k, i))
-            elif len(q) >= self.cfg.min_edge_matches:
+            elif len(q) >= (self.cfg.min_edge_matches if k in near else self.cfg.min_loop_matches):
                 into.append((k, i))
 
     # ------------------------------------------------------------------ losses

@@ -83,6 +83,13 @@ def config_from_args(a):
     return get_config(a.preset, **over)
 
 
+def write_log(path: Path, log: list):
+    """log.jsonl: one JSON object per stage."""
+    import json
+
+    path.write_text("".join(json.dumps(e) + "\n" for e in log))
+
+
 def write_outputs(out: Path, scene, res, cfg, metrics=None):
     """transforms.json (every frame), log.jsonl, config.json, metrics.json."""
     import json
@@ -93,7 +100,7 @@ def write_outputs(out: Path, scene, res, cfg, metrics=None):
                     extra={"ctnerf": {"units": "median depth of the first frames = 1", "train": res.train,
                                       "test": res.test, "method": cfg.method, "preset": cfg.preset}})
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-    (out / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in res.log))
+    write_log(out / "log.jsonl", res.log)
     if metrics is not None:
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
 
@@ -118,7 +125,6 @@ def evaluate_poses(res, gt_c2w) -> dict:
 
 
 def cmd_run(a) -> int:
-    import json
     import os
     import time
 
@@ -167,7 +173,7 @@ def cmd_run(a) -> int:
         tmp = ck.with_suffix(".tmp")
         torch.save(state, tmp)
         os.replace(tmp, ck)
-        (out / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in state["log"]))
+        write_log(out / "log.jsonl", state["log"])
 
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)

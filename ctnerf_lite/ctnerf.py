@@ -27,6 +27,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from data_tools.scene import w2c_to_c2w  # OpenCV world-to-camera -> c2w, the one conversion
+
 # =============================================================================================
 # 1  Geometry
 # =============================================================================================
@@ -619,10 +621,7 @@ def essential_init(q, p, K: np.ndarray):
     z = z[np.isfinite(z) & (z > 0)]
     if len(z) < 8:
         return None
-    c2w = np.eye(4)
-    c2w[:3, :3] = R.T
-    c2w[:3, 3] = (-R.T @ t).ravel()
-    return c2w, float(np.median(z)), int(m.sum())
+    return w2c_to_c2w(R, t.ravel()), float(np.median(z)), int(m.sum())
 
 
 def pnp_init(X: np.ndarray, p: np.ndarray, K: np.ndarray, reproj_px: float = 2.0):
@@ -642,10 +641,7 @@ def pnp_init(X: np.ndarray, p: np.ndarray, K: np.ndarray, reproj_px: float = 2.0
     inl = inl.ravel()
     rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
     R, _ = cv2.Rodrigues(rvec)
-    c2w = np.eye(4)
-    c2w[:3, :3] = R.T
-    c2w[:3, 3] = (-R.T @ tvec).ravel()
-    return c2w, len(inl)
+    return w2c_to_c2w(R, tvec.ravel()), len(inl)
 
 
 class Optimiser:

@@ -1,5 +1,5 @@
 """ctnerf-lite: CT-NeRF, incremental radiance field and camera poses from RGB only."""
-from .config import PRESETS, Config, default_preset, get_config
+from .config import PAPER_SCHEDULE, PRESETS, Config, default_preset, get_config
 from .ctnerf import (
     MLPField,
     Optimiser,
@@ -10,13 +10,16 @@ from .ctnerf import (
     align_sim3,
     backproject,
     c2f_weights,
+    centre_given_rotation,
     compose_update,
     composite,
     depth_error,
     distortion_loss,
     draw_correspondences,
+    epipolar_error,
     fit_field,
     make_field,
+    object_bounds,
     photometric_loss,
     pixel_grid,
     pixel_rays,
@@ -32,6 +35,7 @@ from .ctnerf import (
     rotation_error_deg,
     run,
     sample_depths,
+    sampson_px,
     se3_exp,
     select_sparse,
     so3_exp,
@@ -42,10 +46,12 @@ from .matchers import MatcherUnavailable, cached_match, match
 
 __version__ = "0.1.0"
 __all__ = [
-    "PRESETS", "Config", "default_preset", "get_config", "MLPField", "Optimiser", "Result", "SceneBox", "Sim3",
+    "PAPER_SCHEDULE", "PRESETS", "Config", "default_preset", "get_config", "MLPField", "Optimiser", "Result",
+    "SceneBox", "Sim3",
     "TriPlaneField", "align_sim3", "backproject", "c2f_weights", "compose_update", "composite", "depth_error",
     "distortion_loss", "draw_correspondences", "fit_field", "make_field", "photometric_loss", "pixel_grid",
     "pixel_rays", "pose_errors", "positional_encoding", "project", "psnr", "render_image", "render_rays",
     "reproject", "reprojection_error", "reprojection_loss", "rotation_error_deg", "run", "sample_depths",
-    "se3_exp", "select_sparse", "so3_exp", "so3_log", "ssim", "MatcherUnavailable", "cached_match", "match",
+    "se3_exp", "select_sparse", "epipolar_error", "sampson_px", "object_bounds",
+    "centre_given_rotation", "so3_exp", "so3_log", "ssim", "MatcherUnavailable", "cached_match", "match",
 ]

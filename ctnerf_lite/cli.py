@@ -65,10 +65,11 @@ def _parse_value(v: str):
 
 
 def config_from_args(a):
-    from ctnerf_lite.config import get_config
+    from ctnerf_lite.config import PAPER_SCHEDULE, get_config
 
-    over = {"method": a.method, "matcher": a.matcher, "test_every": a.test_every, "device": a.device,
-            "seed": a.seed}
+    over = dict(PAPER_SCHEDULE) if getattr(a, "paper_schedule", False) else {}
+    over.update({"method": a.method, "matcher": a.matcher, "test_every": a.test_every, "device": a.device,
+                 "seed": a.seed})
     for flag, field in (("no_reproj", "use_reproj"), ("no_tracking", "use_tracking"), ("no_window", "use_window"),
                         ("no_global", "use_global")):
         if getattr(a, flag):
@@ -223,8 +224,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-global", action="store_true", help="ablation: skip global BA")
     r.add_argument("--matcher", default="sift", choices=["sift", "dense", "lightglue", "roma"])
     r.add_argument("--edges", choices=["neighbors", "near", "loop"], default=None)
-    r.add_argument("--track-init", choices=["previous", "pnp"], default=None)
+    r.add_argument("--track-init", choices=["previous", "pnp", "best"], default=None)
     r.add_argument("--init-rot", choices=["fixed", "essential"], default=None)
+    r.add_argument("--paper-schedule", action="store_true",
+                   help="the paper's choice for every beyond-the-paper lever (neighbour edges, P_{i-1} start, fixed "
+                        "first rotations, no epipolar term, fixed bounds); explicit flags still win")
     r.add_argument("--test-every", type=int, default=8, help="hold out every n-th frame (0: none)")
     r.add_argument("--device", default="cpu")
     r.add_argument("--seed", type=int, default=0)

@@ -47,6 +47,8 @@ class Config:
     """Far bound of z-depth in the run's units."""
     box_radius: float = 3.0
     """Half-size of the field's box in the run's units, centred one unit in front of the first camera."""
+    bounds: str = "auto"
+    """'fixed' (near, far, box_radius as set) or 'auto' (a tight box when the first frames see a compact object)."""
     batch_rays: int = 512
     """Photometric rays per iteration."""
     white_bg: bool = False
@@ -60,10 +62,13 @@ class Config:
     """t_m: minimum match confidence."""
     n_s_total: int = 256
     """Correspondences drawn per iteration over all pairs in E (N_s = n_s_total / len(E))."""
-    reproj_weight: float = 1.0
-    """Weight of the reprojection loss against the photometric loss."""
+    reproj_weight: float = 0.3
+    """Weight of the reprojection loss against the photometric loss (the paper: 1; 0.3 measured best beside the
+    epipolar term, which takes over rotation while this term keeps fixing scale through the rendered depth)."""
     reproj_cap: float = 0.0
     """Cap on |p' - p| per match in pixels (0 = the paper's plain L1)."""
+    epipolar_weight: float = 3.0
+    """Beyond the paper: weight of a Sampson epipolar term on the same matches (depth-free; 0 = off, the paper)."""
     match_upsample_below: int = 480
     """Match at 2x (or more) when the image is narrower than this many pixels."""
     # --- the incremental schedule ------------------------------------------------------------
@@ -94,7 +99,7 @@ class Config:
     c2f_post: tuple = (0.1, 0.5)
     """Fractions of post optimisation over which alpha ramps to full (BARF's barf_c2f)."""
     lr_pose_track: float = 1e-3
-    """Pose learning rate during tracking (only the new pose moves; it starts close when track_init='pnp')."""
+    """Pose learning rate during tracking (only the new pose moves; it starts close unless track_init='previous')."""
     method: str = "ctnerf"
     """'ctnerf' (the paper), 'barf' (all frames at once from identity) or 'cf-nerf' (incremental, photometric)."""
     use_reproj: bool = True
@@ -111,8 +116,9 @@ class Config:
     """Verified matches an extra edge to frame i-2 or i-3 needs to be used."""
     min_loop_matches: int = 20
     """Verified matches a loop edge (to an older keyframe) needs to be used."""
-    track_init: str = "pnp"
-    """Start of tracking: 'previous' (P_{i-1}, the paper) or 'pnp' (PnP-RANSAC on rendered depth)."""
+    track_init: str = "best"
+    """Start of tracking: 'previous' (P_{i-1}, the paper), 'pnp' (PnP-RANSAC on rendered depth) or 'best' (PnP or
+    the essential-matrix rotation, whichever has the lower epipolar error)."""
     init_rot: str = "essential"
     """Rotations of the first frames: 'fixed' (identity, the paper) or 'essential' (from the essential matrix)."""
     test_every: int = 8
@@ -157,6 +163,14 @@ PRESETS: dict[str, Config] = {
                          beta_post=200_000, lr_field=1e-3, lr_field_post=(1e-3, 1e-4),
                          lr_pose=3e-3, lr_pose_track=3e-3, c2f_incremental=0.3, device="cuda"),
 }
+
+
+PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", epipolar_weight=0.0,
+                      reproj_weight=1.0, bounds="fixed")
+"""The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
+edges only, tracking from P_{i-1}, the first rotations held at identity, no epipolar term, the configured bounds.
+Field-side additions (tri-plane field, distortion loss, matching upsampled below 480 px) stay as the preset has
+them."""
 
 
 def get_config(name: str = "lite", **overrides) -> Config:

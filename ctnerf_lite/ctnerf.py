@@ -539,6 +539,41 @@ def reprojection_loss(field, q, p, conf, c2w1, c2w2, K, box: SceneBox, near, far
     return reprojection_error(p_hat, p, conf, cap), p_hat, z
 
 
+def sampson_px(q: torch.Tensor, p: torch.Tensor, c2w1: torch.Tensor, c2w2: torch.Tensor, K: torch.Tensor):
+    """Sampson distance (pixels) of matches q <-> p to the epipolar geometry of poses P1, P2 (kornia's F).
+
+    q, p [M,2], c2w [M,4,4] or [4,4] -> [M].  Blind to the global scale; 0 where P1 and P2 share a centre.
+    """
+    from kornia.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_epipolar_distance
+
+    M = len(q)
+    c2w1, c2w2 = c2w1.expand(M, 4, 4), c2w2.expand(M, 4, 4)
+    # no baseline (e.g. a new pose started at P_{i-1}): no epipolar geometry, so those matches count 0 and
+    # get no gradient; a stand-in pose keeps the arithmetic finite
+    valid = (c2w2[:, :3, 3] - c2w1[:, :3, 3]).norm(dim=-1) > 1e-6  # [M]
+    shift = torch.zeros_like(c2w2)
+    shift[:, 0, 3] = 1.0
+    c2w2 = torch.where(valid[:, None, None], c2w2, c2w1.detach() + shift)
+    w1, w2 = torch.linalg.inv(c2w1), torch.linalg.inv(c2w2)  # world-to-camera
+    E = essential_from_Rt(w1[:, :3, :3], w1[:, :3, 3:], w2[:, :3, :3], w2[:, :3, 3:])  # [M,3,3]
+    Kb = K.expand(M, 3, 3)
+    d2 = sampson_epipolar_distance(q[:, None], p[:, None], fundamental_from_essential(E, Kb, Kb), squared=True)
+    return torch.where(valid, torch.sqrt(d2[:, 0] + 1e-8), torch.zeros_like(d2[:, 0]))
+
+
+def epipolar_error(q: torch.Tensor, p: torch.Tensor, conf: torch.Tensor, c2w1: torch.Tensor, c2w2: torch.Tensor,
+                   K: torch.Tensor, cap: float = 0.0) -> torch.Tensor:
+    """Beyond the paper: mean(a * d_S(q, p)), d_S the Sampson distance of the matches to P1, P2 (pixels).
+
+    Needs no depth, so the field's depth errors do not bias it: it pins relative rotation and the direction of
+    translation, while L_rp (through z) fixes scale.  q, p [M,2], conf [M], c2w [M,4,4].
+    """
+    e = sampson_px(q, p, c2w1, c2w2, K)
+    if cap > 0:
+        e = cap * torch.tanh(e / cap)
+    return (conf * e).mean()
+
+
 # =============================================================================================
 # 4  Optimisation: init, tracking, window BA, global BA, post
 # =============================================================================================
@@ -600,13 +635,15 @@ def _pair_tensors(q, p, c):
 def essential_init(q, p, K: np.ndarray):
     """Relative pose of camera 2 in camera 1's frame from matches (USAC_MAGSAC essential matrix).
 
-    Returns (c2w_2 [4,4] with unit baseline, median triangulated depth in camera 1, inliers) or None.
+    Returns (c2w_2 [4,4] with unit baseline, median triangulated depth in camera 1, inliers, the triangulated
+    points [M,3] in camera 1's frame) or None.
     """
     import cv2
 
     if len(q) < 8:
         return None
-    a, b = np.ascontiguousarray(q - 0.5), np.ascontiguousarray(p - 0.5)  # OpenCV pixel coordinates
+    # q, p and K share the +0.5 pixel-centre convention; OpenCV's geometry needs only that they agree
+    a, b = np.ascontiguousarray(q, np.float64), np.ascontiguousarray(p, np.float64)
     E, inl = cv2.findEssentialMat(a, b, K, cv2.USAC_MAGSAC, 0.999, 1.0)
     if E is None or E.shape != (3, 3):
         return None
@@ -617,11 +654,11 @@ def essential_init(q, p, K: np.ndarray):
     P1 = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
     P2 = K @ np.hstack([R, t])
     X = cv2.triangulatePoints(P1, P2, a[m].T, b[m].T)
-    z = X[2] / X[3]
-    z = z[np.isfinite(z) & (z > 0)]
-    if len(z) < 8:
+    X = (X[:3] / X[3]).T  # [M,3]
+    X = X[np.isfinite(X).all(1) & (X[:, 2] > 0)]
+    if len(X) < 8:
         return None
-    return w2c_to_c2w(R, t.ravel()), float(np.median(z)), int(m.sum())
+    return w2c_to_c2w(R, t.ravel()), float(np.median(X[:, 2])), int(m.sum()), X
 
 
 def pnp_init(X: np.ndarray, p: np.ndarray, K: np.ndarray, reproj_px: float = 2.0):
@@ -633,7 +670,7 @@ def pnp_init(X: np.ndarray, p: np.ndarray, K: np.ndarray, reproj_px: float = 2.0
 
     if len(X) < 6:
         return None
-    obj, img = np.ascontiguousarray(X, np.float64), np.ascontiguousarray(p - 0.5, np.float64)
+    obj, img = np.ascontiguousarray(X, np.float64), np.ascontiguousarray(p, np.float64)  # p and K: +0.5 centres
     ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=300, reprojectionError=reproj_px,
                                              confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
     if not ok or inl is None or len(inl) < 6:
@@ -642,6 +679,60 @@ def pnp_init(X: np.ndarray, p: np.ndarray, K: np.ndarray, reproj_px: float = 2.0
     rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
     R, _ = cv2.Rodrigues(rvec)
     return w2c_to_c2w(R, tvec.ravel()), len(inl)
+
+
+def centre_given_rotation(X: np.ndarray, p: np.ndarray, K: np.ndarray, R: np.ndarray, reproj_px: float = 2.0,
+                          iters: int = 200, seed: int = 0):
+    """Camera centre C [3] from world points X [M,3] seen at pixels p [M,2] when the rotation R (c2w's) is known.
+
+    The ray u = K^-1 p must be parallel to R^T (X - C): [u]x R^T C = [u]x R^T X, linear in C.  RANSAC over
+    2-point samples, then least squares on the inliers.  -> (C [3], n_inliers) or None.
+    """
+    if len(X) < 6:
+        return None
+    u = np.concatenate([p, np.ones((len(p), 1))], 1) @ np.linalg.inv(K).T  # [M,3]
+    Y = X @ R  # R^T X, [M,3]
+    ux = np.zeros((len(u), 3, 3))
+    ux[:, 0, 1], ux[:, 0, 2], ux[:, 1, 2] = -u[:, 2], u[:, 1], -u[:, 0]
+    ux = ux - ux.transpose(0, 2, 1)  # [M,3,3] skew(u)
+    A, b = ux @ R.T, np.einsum("mij,mj->mi", ux, Y)  # [u]x R^T C = [u]x Y
+
+    def solve(idx):
+        return np.linalg.lstsq(A[idx].reshape(-1, 3), b[idx].reshape(-1), rcond=None)[0]
+
+    def px_err(C):
+        xc = (X - C) @ R
+        z = xc[:, 2]
+        uv = (xc @ K.T)[:, :2] / np.where(np.abs(z) > 1e-9, z, 1e-9)[:, None]
+        return np.where(z > 0, np.linalg.norm(uv - p, axis=1), np.inf)
+
+    rng = np.random.default_rng(seed)
+    best = None
+    for _ in range(iters):
+        inl = px_err(solve(rng.choice(len(X), 2, replace=False))) < reproj_px
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    if best.sum() < 6:
+        return None
+    C = solve(np.flatnonzero(best))
+    return C, int((px_err(C) < reproj_px).sum())
+
+
+def object_bounds(X: np.ndarray, max_radius: float, ratio: float = 2.0):
+    """Beyond the paper: a tight field box for a compact object seen from outside, from triangulated points.
+
+    X [M,3] in the first camera's frame, scaled so that the median depth is 1.  When the depth range is narrow
+    (98th / 2nd percentile < ``ratio``: an object, not a room), the box is centred on the points' robust bounding
+    box with 3x its largest half-size (room for the sides not yet seen), and near / far bracket it.
+    -> (center [3], radius, near, far) or None (keep the configured bounds).
+    """
+    lo, hi = np.percentile(X, 2, axis=0), np.percentile(X, 98, axis=0)
+    if lo[2] <= 0 or hi[2] / lo[2] >= ratio:
+        return None
+    c = (lo + hi) / 2
+    r = float(min(max_radius, 3.0 * (hi - lo).max() / 2))
+    dist = float(np.linalg.norm(c))
+    return c, r, max(0.05, dist - 1.5 * r), dist + 2 * r
 
 
 class Optimiser:
@@ -750,6 +841,8 @@ class Optimiser:
                 l_rp, _, _ = reprojection_loss(self.field, q, p, cc, P1, P2, self.K, self.box, self.near, self.far,
                                                cfg.n_samples, alpha, cfg.reproj_cap, self.gen)
                 loss = loss + cfg.reproj_weight * l_rp
+                if cfg.epipolar_weight > 0:
+                    loss = loss + cfg.epipolar_weight * epipolar_error(q, p, cc, P1, P2, self.K, cfg.reproj_cap)
         return loss, float(l_photo.detach()), float(l_rp.detach())
 
     def _optimise(self, name: str, frame: int, iters: int, pose_frames: list, loss_frames: list, train_field: bool,
@@ -799,6 +892,9 @@ class Optimiser:
                  "seconds": round(time.perf_counter() - t0, 3)}
         if name in ("track", "track_test") and frame in self.init_info:
             entry["init"] = self.init_info[frame]
+        if name == "init":
+            entry["bounds"] = self.init_info.get("bounds", f"fixed: box radius {self.box.radius:.2f}, "
+                                                           f"near {self.near:.2f}, far {self.far:.2f}")
         entry.update(self.depth_diagnostic(frame))
         self.log.append(entry)
         self.stage_count += 1
@@ -839,6 +935,12 @@ class Optimiser:
         first = essential_init(q.numpy(), p.numpy(), self.K_np) if len(q) >= 8 else None
         if first is not None:
             scale = 1.0 / first[1]
+            b = object_bounds(first[3] * scale, cfg.box_radius) if cfg.bounds == "auto" else None
+            if b is not None:
+                self.box = SceneBox(torch.tensor(b[0], dtype=torch.float32), b[1])
+                self.near, self.far = min(b[2], cfg.far), min(b[3], cfg.far)
+                self.init_info["bounds"] = f"object: box radius {b[1]:.2f} at {np.round(b[0], 2).tolist()}, " \
+                                           f"near {self.near:.2f}, far {self.far:.2f}"
         prev = torch.eye(4)
         for n, k in enumerate(init[1:], 1):
             q, p, c = self.pair(init[n - 1], k)
@@ -859,14 +961,18 @@ class Optimiser:
                        alpha=self.alpha_incremental())
 
     def initial_pose(self, i: int, edges=None) -> torch.Tensor:
-        """P_i's start: P_{i-1} (paper) or PnP-RANSAC against rendered depth of matched pixels of earlier frames."""
+        """P_i's start (cfg.track_init): 'previous' = P_{i-1} (paper); 'pnp' = PnP-RANSAC against the rendered depth
+        at matched pixels of earlier frames; 'best' = the PnP pose or the essential-matrix rotation (relative to
+        frame i-1) with its centre from the same 3D points, whichever has the lower epipolar (Sampson) error over
+        all of frame i's matches: the depth-free judge, since PnP on imperfect depth can trade rotation for
+        translation."""
         prev = max(k for k in self.active if k < i)
         start = self.poses([prev])[0].detach()
-        if self.cfg.track_init != "pnp":
+        if self.cfg.track_init not in ("pnp", "best"):
             self.init_info[i] = "previous"
             return start
         self.init_info[i] = "previous (no matches)"
-        Xs, ps = [], []
+        Xs, ps, ms = [], [], []
         for a, b in (self.edges if edges is None else edges):
             if b != i:
                 continue
@@ -880,19 +986,42 @@ class Optimiser:
                                 self.alpha_incremental(), False)["depth"]
             Xs.append((o + z[:, None] * d).numpy())
             ps.append(p.numpy())
+            ms.append((a, q, p))
         if not Xs:
             return start
-        res = pnp_init(np.concatenate(Xs), np.concatenate(ps), self.K_np)
+        X, p_all = np.concatenate(Xs), np.concatenate(ps)
+        cands = {}
+        res = pnp_init(X, p_all, self.K_np)
         if res is None:
-            self.init_info[i] = f"previous (PnP failed on {sum(len(x) for x in Xs)} points)"
-            return start
-        c2w = torch.tensor(res[0], dtype=torch.float32)
-        # keep PnP only when it is plausible (not a flip far from the previous pose)
-        if rotation_error_deg(c2w[:3, :3].numpy(), start[:3, :3].numpy()) > 45:
+            self.init_info[i] = f"previous (PnP failed on {len(X)} points)"
+        elif rotation_error_deg(res[0][:3, :3], start[:3, :3].numpy()) > 45:  # a flip far from the previous pose
             self.init_info[i] = "previous (PnP implausible)"
+        else:
+            cands["pnp"] = (torch.tensor(res[0], dtype=torch.float32), f"{res[1]}/{len(X)} inliers")
+        if self.cfg.track_init == "best" and ms and ms[0][0] == prev:
+            rel = essential_init(ms[0][1].numpy(), ms[0][2].numpy(), self.K_np)
+            if rel is not None:
+                R = start[:3, :3].double().numpy() @ rel[0][:3, :3]
+                cr = centre_given_rotation(X, p_all, self.K_np, R)
+                if cr is not None:
+                    c2w = np.eye(4)
+                    c2w[:3, :3], c2w[:3, 3] = R, cr[0]
+                    cands["essential"] = (torch.tensor(c2w, dtype=torch.float32), f"{cr[1]}/{len(X)} inliers")
+        if not cands:
             return start
-        self.init_info[i] = f"pnp ({res[1]}/{sum(len(x) for x in Xs)} inliers)"
-        return c2w
+        if len(cands) == 1:
+            (name, (c2w, info)), = cands.items()
+            self.init_info[i] = f"{name} ({info})"
+            return c2w
+        scores = {}
+        with torch.no_grad():
+            for name, (c2w, _) in cands.items():
+                d = torch.cat([sampson_px(q, p, self.poses([a])[0], c2w, self.K) for a, q, p in ms])
+                scores[name] = float(d.median())
+        name = min(scores, key=scores.get)
+        self.init_info[i] = f"{name} ({cands[name][1]}; median Sampson px " + \
+            ", ".join(f"{k} {v:.2f}" for k, v in scores.items()) + ")"
+        return cands[name][0]
 
     def track_frame(self, i: int, iters: int | None = None, lr: float | None = None):
         """Tracking: only P_i moves, the field is frozen; E = {I_prev, I_i}."""
@@ -995,6 +1124,7 @@ class Optimiser:
                 "test_edges": self.test_edges,
                 "done_frames": self.done_frames, "log": self.log, "stage_count": self.stage_count,
                 "finished": self.finished, "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
+                "bounds": (self.box.center, self.box.radius, self.near, self.far), "init_info": self.init_info,
                 "config": self.cfg.to_dict()}
 
     def load_state_dict(self, s: dict):
@@ -1005,6 +1135,10 @@ class Optimiser:
         self.test_edges = [tuple(e) for e in s["test_edges"]]
         self.done_frames, self.log, self.stage_count = s["done_frames"], list(s["log"]), s["stage_count"]
         self.finished = s["finished"]
+        if "bounds" in s:  # (checkpoints before auto bounds keep the configured ones)
+            c, r, self.near, self.far = s["bounds"]
+            self.box = SceneBox(c, r)
+        self.init_info = dict(s.get("init_info", {}))
         self.gen.set_state(s["gen"])
         torch.set_rng_state(s["torch_rng"])
 

@@ -7,7 +7,17 @@ import pytest
 import torch
 
 from ctnerf_lite.config import get_config
-from ctnerf_lite.ctnerf import pose_errors, run, split_frames
+from ctnerf_lite.ctnerf import (
+    centre_given_rotation,
+    compose_update,
+    essential_init,
+    object_bounds,
+    pnp_init,
+    pose_errors,
+    rotation_error_deg,
+    run,
+    split_frames,
+)
 from ctnerf_lite.matchers import match
 from data_tools import load_scene
 from data_tools.synth import make_scene, write_synthetic
@@ -162,3 +172,55 @@ def test_cli_run_contract(tmp_path, capsys):
     assert "finished" in capsys.readouterr().out
     # resuming with other settings is refused
     assert main(args + ["--resume", "--set=beta_post=99"]) == 2
+
+
+def _points_and_view(seed=0, n=300):
+    """Random 3D points in front of camera 1 (identity) and a second camera turned by ~10 deg."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]])
+    X = np.concatenate([rng.uniform(-1.5, 1.5, (n, 2)), rng.uniform(2, 5, (n, 1))], 1)
+    c2w = compose_update(torch.eye(4, dtype=torch.float64),
+                         torch.tensor([0.4, -0.05, 0.1, 0.03, -0.17, 0.05], dtype=torch.float64)).numpy()
+    xc = (X - c2w[:3, 3]) @ c2w[:3, :3]
+    p = (xc @ K.T)[:, :2] / xc[:, 2:3]
+    q = (X @ K.T)[:, :2] / X[:, 2:3]
+    return K, X, q, p, c2w, rng
+
+
+def test_pose_inits_recover_a_known_pose():
+    """PnP, the essential matrix and the centre-given-rotation solver on exact synthetic data with 30 % outliers."""
+    K, X, q, p, c2w, rng = _points_and_view()
+    bad = rng.random(len(p)) < 0.3
+    p_noisy = p + rng.normal(0, 0.2, p.shape)
+    p_noisy[bad] += rng.uniform(-30, 30, (bad.sum(), 2))
+    est, n_inl = pnp_init(X, p_noisy, K)
+    assert rotation_error_deg(est[:3, :3], c2w[:3, :3]) < 0.2 and np.linalg.norm(est[:3, 3] - c2w[:3, 3]) < 0.02
+    assert n_inl >= 0.6 * len(X)
+    rel, depth, _, X_tri = essential_init(q, p_noisy, K)  # unit baseline: only the direction of translation is known
+    assert rotation_error_deg(rel[:3, :3], c2w[:3, :3]) < 0.2
+    t = c2w[:3, 3] / np.linalg.norm(c2w[:3, 3])
+    assert np.degrees(np.arccos(np.clip(rel[:3, 3] @ t, -1, 1))) < 2.0
+    assert len(X_tri) >= 0.6 * len(X) and abs(depth * np.linalg.norm(c2w[:3, 3]) - np.median(X[:, 2])) < 0.1
+    C, n_c = centre_given_rotation(X, p_noisy, K, c2w[:3, :3])
+    assert np.linalg.norm(C - c2w[:3, 3]) < 0.02 and n_c >= 0.6 * len(X)
+    assert centre_given_rotation(X[:4], p[:4], K, c2w[:3, :3]) is None  # too few points
+
+
+def test_best_track_init_runs_and_reports_its_choice(orbit96):
+    imgs, _, K, _ = orbit96
+    cfg = get_config("smoke", **TINY, test_every=0, track_init="best")
+    res = run(imgs[:6], K, cfg, _matcher(imgs, cfg), progress=False)
+    inits = [e["init"] for e in res.log if e["stage"] == "track"]
+    assert len(inits) == 3 and all(s.split()[0] in ("pnp", "essential") for s in inits), inits
+
+
+def test_object_bounds_only_for_compact_objects():
+    rng = np.random.default_rng(0)
+    obj = rng.normal(0, 0.05, (500, 3)) + [0.02, 0, 1.0]  # a small object one unit ahead
+    c, r, near, far = object_bounds(obj, max_radius=3.0)
+    assert np.allclose(c, [0.02, 0, 1.0], atol=0.02) and 0.2 < r < 0.6
+    assert near < 1 - r and far > 1 + r  # near and far bracket the box along the view axis
+    inside = (np.abs(obj - c) <= r).all(1).mean()
+    assert inside > 0.99
+    room = np.concatenate([rng.uniform(-2, 2, (500, 2)), rng.uniform(0.4, 3.0, (500, 1))], 1)
+    assert object_bounds(room, max_radius=3.0) is None

@@ -7,6 +7,7 @@ from ctnerf_lite.ctnerf import (
     TriPlaneField,
     compose_update,
     draw_correspondences,
+    epipolar_error,
     reproject,
     reprojection_error,
     reprojection_loss,
@@ -86,3 +87,36 @@ def test_select_sparse_and_draw():
     pairs = [tuple(torch.tensor(a) for a in (q2, p2, c2))] * 4
     drawn = draw_correspondences(pairs, 256, torch.Generator().manual_seed(0))
     assert [len(d[0]) for d in drawn] == [64] * 4  # N_s = 256 / len(E)
+
+
+def test_epipolar_error_zero_on_truth_scale_free_and_gradients():
+    """The Sampson term (beyond the paper): ~0 for exact matches, blind to the global scale, grows with a
+    rotation error, and its gradients agree with finite differences."""
+    K, c2w1, c2w2, q, z, _, conf = _problem()
+    p = reproject(q, z, c2w1, c2w2, K)  # exact matches
+    M = len(q)
+    P1, P2 = c2w1.expand(M, 4, 4), c2w2.expand(M, 4, 4)
+    assert float(epipolar_error(q, p, conf, P1, P2, K)) < 1e-3
+    P1s, P2s = P1.clone(), P2.clone()
+    P1s[:, :3, 3] *= 3.0
+    P2s[:, :3, 3] *= 3.0
+    assert float(epipolar_error(q, p, conf, P1s, P2s, K)) < 1e-3
+    turned = compose_update(c2w2, torch.tensor([0, 0, 0, 0.01, 0, 0], dtype=torch.float64)).expand(M, 4, 4)
+    assert float(epipolar_error(q, p, conf, P1, turned, K)) > 0.2  # 0.57 deg of pitch: ~1 px across the epipolar lines
+
+    p_noisy = p + torch.randn(M, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    loss = lambda a, b: epipolar_error(  # noqa: E731
+        q, p_noisy, conf, compose_update(c2w1, a).expand(M, 4, 4), compose_update(c2w2, b).expand(M, 4, 4), K)
+    xi1 = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    xi2 = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(loss, (xi1, xi2), eps=1e-7, atol=1e-5)
+
+
+def test_epipolar_error_without_baseline_is_zero_and_finite():
+    """A new pose started at P_{i-1} has no baseline: the term must be 0 with finite gradients, not NaN."""
+    K, c2w1, _, q, z, p, conf = _problem()
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    M = len(q)
+    loss = epipolar_error(q, p, conf, c2w1.expand(M, 4, 4), compose_update(c2w1, xi).expand(M, 4, 4), K)
+    loss.backward()
+    assert float(loss) == 0.0 and torch.isfinite(xi.grad).all()

@@ -224,3 +224,16 @@ def test_object_bounds_only_for_compact_objects():
     assert inside > 0.99
     room = np.concatenate([rng.uniform(-2, 2, (500, 2)), rng.uniform(0.4, 3.0, (500, 1))], 1)
     assert object_bounds(room, max_radius=3.0) is None
+
+
+def test_paper_schedule_flag_sets_every_lever_and_explicit_flags_win():
+    from ctnerf_lite.cli import build_parser, config_from_args
+    from ctnerf_lite.config import PAPER_SCHEDULE
+
+    cfg = config_from_args(build_parser().parse_args(["run", "DATA", "--out", "OUT", "--paper-schedule"]))
+    assert all(getattr(cfg, k) == v for k, v in PAPER_SCHEDULE.items())
+    default = get_config("lite")
+    assert any(getattr(default, k) != v for k, v in PAPER_SCHEDULE.items())  # the flag changes something
+    cfg = config_from_args(build_parser().parse_args(["run", "D", "--out", "O", "--paper-schedule", "--edges", "loop",
+                                                      "--set", "epipolar_weight=1.5"]))
+    assert cfg.edges == "loop" and cfg.epipolar_weight == 1.5 and cfg.track_init == "previous"

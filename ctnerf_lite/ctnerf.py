@@ -692,9 +692,7 @@ def centre_given_rotation(X: np.ndarray, p: np.ndarray, K: np.ndarray, R: np.nda
         return None
     u = np.concatenate([p, np.ones((len(p), 1))], 1) @ np.linalg.inv(K).T  # [M,3]
     Y = X @ R  # R^T X, [M,3]
-    ux = np.zeros((len(u), 3, 3))
-    ux[:, 0, 1], ux[:, 0, 2], ux[:, 1, 2] = -u[:, 2], u[:, 1], -u[:, 0]
-    ux = ux - ux.transpose(0, 2, 1)  # [M,3,3] skew(u)
+    ux = skew(torch.from_numpy(u)).numpy()  # [M,3,3]
     A, b = ux @ R.T, np.einsum("mij,mj->mi", ux, Y)  # [u]x R^T C = [u]x Y
 
     def solve(idx):

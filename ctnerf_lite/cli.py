@@ -20,8 +20,8 @@ def cmd_synth(a) -> int:
     from data_tools.synth import write_synthetic
 
     t0 = time.perf_counter()
-    out = write_synthetic(a.out, a.trajectory, a.frames, a.size, a.seed, a.ss)
-    print(f"wrote {a.frames} frames ({a.size[0]}x{a.size[1]}, {a.trajectory}) to {out} "
+    out = write_synthetic(a.out, a.trajectory, a.frames, a.size, a.seed, a.ss, a.variant, a.arc_deg)
+    print(f"wrote {a.frames} frames ({a.size[0]}x{a.size[1]}, {a.trajectory}, {a.variant}) to {out} "
           f"in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -29,7 +29,7 @@ def cmd_synth(a) -> int:
 def cmd_info(a) -> int:
     from data_tools import load_scene
 
-    print(load_scene(a.path, downscale=a.downscale).describe())
+    print(load_scene(a.path, downscale=a.downscale, fov_deg=a.fov_deg).describe())
     return 0
 
 
@@ -97,7 +97,7 @@ def write_outputs(out: Path, scene, res, cfg, metrics=None):
 
     from data_tools import save_transforms
 
-    save_transforms(out / "transforms.json", scene.names, scene.K, res.c2w, scene.size, file_paths=scene.file_paths,
+    save_transforms(out / "transforms.json", scene.names, scene.Ks, res.c2w, scene.size, file_paths=scene.file_paths,
                     extra={"ctnerf": {"units": "median depth of the first frames = 1", "train": res.train,
                                       "test": res.test, "method": cfg.method, "preset": cfg.preset}})
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
@@ -116,7 +116,9 @@ def evaluate_poses(res, gt_c2w) -> dict:
     err = pose_errors(res.c2w, gt_c2w, align=sim)
     tr = np.array(res.train)
     te = np.array(res.test, dtype=int)
-    return {"frames": len(res.c2w), "rot_mean_deg": err["rot_mean"], "trans_mean": err["trans_mean"],
+    return {"frames": len(res.c2w), "registered": int(np.isfinite(res.c2w.reshape(len(res.c2w), -1)).all(1).sum()),
+            "rot_mean_deg": err["rot_mean"], "rot_median_deg": float(np.median(err["rot_deg"])),
+            "trans_mean": err["trans_mean"],
             "trans_rel": err["trans_rel"], "extent": err["extent"],
             "rot_mean_train_deg": float(err["rot_deg"][tr].mean()),
             "rot_mean_test_deg": float(err["rot_deg"][te].mean()) if len(te) else None,
@@ -153,7 +155,7 @@ def cmd_run(a) -> int:
             return 2
         print(f"resuming from {ck} (frame {resume_state['done_frames']}, "
               f"{'finished' if resume_state['finished'] else 'in progress'})")
-    full = load_scene(a.data)
+    full = load_scene(a.data, fov_deg=a.fov_deg)
     if a.max_frames:
         full = full.subset(slice(0, a.max_frames))
     scene = full.resized(width=a.width, downscale=None if a.width else a.downscale)
@@ -180,7 +182,7 @@ def cmd_run(a) -> int:
     np.random.seed(cfg.seed)
     t0 = time.perf_counter()
     try:
-        res = run(scene.images, scene.K, cfg, matcher, resume_state=resume_state, checkpoint_fn=checkpoint,
+        res = run(scene.images, scene.Ks, cfg, matcher, resume_state=resume_state, checkpoint_fn=checkpoint,
                   gt_depth=scene.depth)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the last checkpoint is {ck}; continue with --resume", file=sys.stderr)
@@ -199,6 +201,8 @@ def cmd_run(a) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from data_tools.synth import VARIANTS
+
     ap = argparse.ArgumentParser(prog="ctnerf-lite", description="CT-NeRF: incremental NeRF and poses from RGB only")
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("synth", help="render a synthetic sequence (nerfstudio folder with exact depth)")
@@ -208,10 +212,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--size", type=_size, default=(160, 120), help="WxH, e.g. 160x120")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--ss", type=int, default=3, help="supersampling per axis (anti-aliasing)")
+    s.add_argument("--variant", default="room", choices=list(VARIANTS),
+                   help="scene: room (default), weak texture, repetitive texture, distant background, small objects "
+                        "on a table, dark background (object-centric), light (lighting change along the path)")
+    s.add_argument("--arc-deg", type=float, default=360.0, help="orbit span in degrees (frames are arc/N apart)")
     s.set_defaults(fn=cmd_synth)
     i = sub.add_parser("info", help="describe a scene folder")
     i.add_argument("path")
     i.add_argument("--downscale", type=float, default=1)
+    i.add_argument("--fov-deg", type=float, default=None, help="horizontal field of view for a plain image folder")
     i.set_defaults(fn=cmd_info)
     r = sub.add_parser("run", help="estimate every pose and a field from the images of DATA (RGB only)")
     r.add_argument("data")
@@ -229,12 +238,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--paper-schedule", action="store_true",
                    help="the paper's choice for every beyond-the-paper lever (neighbour edges, P_{i-1} start, fixed "
                         "first rotations, no epipolar term, fixed bounds); explicit flags still win")
-    r.add_argument("--test-every", type=int, default=8, help="hold out every n-th frame (0: none)")
+    r.add_argument("--test-every", type=int, default=0,
+                   help="hold out every n-th frame as a test view, posed afterwards against the frozen field "
+                        "(8: the paper's protocol; default 0: every frame trains, as a pose tool should)")
     r.add_argument("--device", default="cpu")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--downscale", type=float, default=1)
     r.add_argument("--width", type=int, default=None)
     r.add_argument("--max-frames", type=int, default=None)
+    r.add_argument("--fov-deg", type=float, default=None, help="horizontal field of view for a plain image folder")
     r.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     r.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override any config field")
     r.set_defaults(fn=cmd_run)

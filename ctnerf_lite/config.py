@@ -121,8 +121,9 @@ class Config:
     the essential-matrix rotation, whichever has the lower epipolar error)."""
     init_rot: str = "essential"
     """Rotations of the first frames: 'fixed' (identity, the paper) or 'essential' (from the essential matrix)."""
-    test_every: int = 8
-    """Hold out every n-th frame (frames 7, 15, 23, ... for 8) as test views; 0 = none."""
+    test_every: int = 0
+    """Hold out every n-th frame (frames 7, 15, 23, ... for 8: the paper's protocol) as test views; 0 = none (every
+    frame trains and is posed by the incremental chain: the default, what a pose tool is for)."""
     # --- run ---------------------------------------------------------------------------------
     seed: int = 0
     """Random seed (runs on CPU are deterministic for a given seed)."""

@@ -11,7 +11,8 @@
     5 evaluation    image metrics                                          (notebook 06)
 
 Conventions: camera-to-world 4x4 ``c2w`` in OpenCV camera axes (x right, y down,
-z forward), pixel centres at +0.5, one pinhole ``K`` [3,3].  Rays are parametrised by
+z forward), pixel centres at +0.5, a pinhole ``K`` [3,3] per frame (``Ks`` [N,3,3]; every function that
+takes a ``K`` also takes one per point, [M,3,3]).  Rays are parametrised by
 z-depth: a ray direction has camera-z component 1, so the ray parameter *is* the depth
 along the optical axis and pi^-1(q, P, K, z(q)) is the rendered surface point.
 """
@@ -122,13 +123,13 @@ def pixel_grid(width: int, height: int, dtype=torch.float32) -> torch.Tensor:
 
 
 def pixel_rays(uv: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor):
-    """Rays through pixels.  uv [...,2], c2w [...,4,4] -> origins [...,3], directions [...,3].
+    """Rays through pixels.  uv [...,2], c2w [...,4,4], K [3,3] or [...,3,3] -> origins [...,3], directions [...,3].
 
     Directions are *not* unit: their camera-z component is 1, so the point at ray parameter
     t has z-depth t.
     """
     ones = torch.ones_like(uv[..., :1])
-    d_cam = torch.cat([uv, ones], -1) @ torch.linalg.inv(K.to(uv.dtype)).T  # [..., 3], z = 1
+    d_cam = (torch.linalg.inv(K.to(uv.dtype)) @ torch.cat([uv, ones], -1)[..., None])[..., 0]  # [..., 3], z = 1
     R, t = c2w[..., :3, :3], c2w[..., :3, 3]
     d = (R @ d_cam[..., None])[..., 0]
     return t.expand_as(d), d
@@ -511,10 +512,14 @@ def draw_correspondences(pairs: list, n_total: int = 256, generator=None) -> lis
     return out
 
 
-def reproject(q: torch.Tensor, z: torch.Tensor, c2w1: torch.Tensor, c2w2: torch.Tensor, K: torch.Tensor):
-    """p' = pi(pi^-1(q, P1, K, z), P2, K): move pixels q of image 1 into image 2.  q [M,2], z [M] -> [M,2]."""
+def reproject(q: torch.Tensor, z: torch.Tensor, c2w1: torch.Tensor, c2w2: torch.Tensor, K: torch.Tensor,
+              K2: torch.Tensor | None = None):
+    """p' = pi(pi^-1(q, P1, K1, z), P2, K2): move pixels q of image 1 into image 2.  q [M,2], z [M] -> [M,2].
+
+    K is image 1's intrinsics ([3,3] or [M,3,3]); K2 image 2's (default: the same).
+    """
     x = backproject(q, z, c2w1, K)
-    uv, _ = project(x, c2w2, K)
+    uv, _ = project(x, c2w2, K if K2 is None else K2)
     return uv
 
 
@@ -527,7 +532,7 @@ def reprojection_error(p_hat: torch.Tensor, p: torch.Tensor, conf: torch.Tensor,
 
 
 def reprojection_loss(field, q, p, conf, c2w1, c2w2, K, box: SceneBox, near, far, n_samples: int,
-                      alpha=None, cap: float = 0.0, generator=None, stratified: bool = True):
+                      alpha=None, cap: float = 0.0, generator=None, stratified: bool = True, K2=None):
     """L_rp for one pair: render z(q) with the current field from P1, back-project, project with P2.
 
     Gradients reach both poses and, through the rendered depth, the field.  -> (loss, p' [M,2], z [M]).
@@ -535,14 +540,16 @@ def reprojection_loss(field, q, p, conf, c2w1, c2w2, K, box: SceneBox, near, far
     o, d = pixel_rays(q, c2w1, K)
     z = render_rays(field, o, d, box, near, far, n_samples, alpha, stratified=stratified,
                     generator=generator)["depth"]
-    p_hat = reproject(q, z, c2w1, c2w2, K)
+    p_hat = reproject(q, z, c2w1, c2w2, K, K2)
     return reprojection_error(p_hat, p, conf, cap), p_hat, z
 
 
-def sampson_px(q: torch.Tensor, p: torch.Tensor, c2w1: torch.Tensor, c2w2: torch.Tensor, K: torch.Tensor):
+def sampson_px(q: torch.Tensor, p: torch.Tensor, c2w1: torch.Tensor, c2w2: torch.Tensor, K: torch.Tensor,
+               K2: torch.Tensor | None = None):
     """Sampson distance (pixels) of matches q <-> p to the epipolar geometry of poses P1, P2 (kornia's F).
 
-    q, p [M,2], c2w [M,4,4] or [4,4] -> [M].  Blind to the global scale; 0 where P1 and P2 share a centre.
+    q, p [M,2], c2w [M,4,4] or [4,4], K (image 1) and K2 (image 2, default K) [3,3] or [M,3,3] -> [M].
+    Blind to the global scale; 0 where P1 and P2 share a centre.
     """
     from kornia.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_epipolar_distance
 
@@ -556,19 +563,19 @@ def sampson_px(q: torch.Tensor, p: torch.Tensor, c2w1: torch.Tensor, c2w2: torch
     c2w2 = torch.where(valid[:, None, None], c2w2, c2w1.detach() + shift)
     w1, w2 = torch.linalg.inv(c2w1), torch.linalg.inv(c2w2)  # world-to-camera
     E = essential_from_Rt(w1[:, :3, :3], w1[:, :3, 3:], w2[:, :3, :3], w2[:, :3, 3:])  # [M,3,3]
-    Kb = K.expand(M, 3, 3)
-    d2 = sampson_epipolar_distance(q[:, None], p[:, None], fundamental_from_essential(E, Kb, Kb), squared=True)
+    K1b, K2b = K.expand(M, 3, 3), (K if K2 is None else K2).expand(M, 3, 3)
+    d2 = sampson_epipolar_distance(q[:, None], p[:, None], fundamental_from_essential(E, K1b, K2b), squared=True)
     return torch.where(valid, torch.sqrt(d2[:, 0] + 1e-8), torch.zeros_like(d2[:, 0]))
 
 
 def epipolar_error(q: torch.Tensor, p: torch.Tensor, conf: torch.Tensor, c2w1: torch.Tensor, c2w2: torch.Tensor,
-                   K: torch.Tensor, cap: float = 0.0) -> torch.Tensor:
+                   K: torch.Tensor, cap: float = 0.0, K2: torch.Tensor | None = None) -> torch.Tensor:
     """Beyond the paper: mean(a * d_S(q, p)), d_S the Sampson distance of the matches to P1, P2 (pixels).
 
     Needs no depth, so the field's depth errors do not bias it: it pins relative rotation and the direction of
     translation, while L_rp (through z) fixes scale.  q, p [M,2], conf [M], c2w [M,4,4].
     """
-    e = sampson_px(q, p, c2w1, c2w2, K)
+    e = sampson_px(q, p, c2w1, c2w2, K, K2)
     if cap > 0:
         e = cap * torch.tanh(e / cap)
     return (conf * e).mean()
@@ -632,18 +639,28 @@ def _pair_tensors(q, p, c):
     return tuple(torch.as_tensor(np.asarray(a), dtype=torch.float32) for a in (q, p, c))
 
 
-def essential_init(q, p, K: np.ndarray):
+def _normalised(x: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels [M,2] -> normalised image coordinates K^-1 [u v 1] (first two), [M,2]."""
+    return (np.concatenate([x, np.ones((len(x), 1))], 1) @ np.linalg.inv(K).T)[:, :2]
+
+
+def essential_init(q, p, K: np.ndarray, K2: np.ndarray | None = None):
     """Relative pose of camera 2 in camera 1's frame from matches (USAC_MAGSAC essential matrix).
 
-    Returns (c2w_2 [4,4] with unit baseline, median triangulated depth in camera 1, inliers, the triangulated
-    points [M,3] in camera 1's frame) or None.
+    K: camera 1's intrinsics, K2 camera 2's (default K).  Returns (c2w_2 [4,4] with unit baseline, median
+    triangulated depth in camera 1, inliers, the triangulated points [M,3] in camera 1's frame) or None.
     """
     import cv2
 
     if len(q) < 8:
         return None
-    # q, p and K share the +0.5 pixel-centre convention; OpenCV's geometry needs only that they agree
+    # q, p and K share the +0.5 pixel-centre convention; OpenCV's geometry needs only that they agree.  With two
+    # cameras the points are normalised by their own K and the 1 px threshold by the mean focal length.
     a, b = np.ascontiguousarray(q, np.float64), np.ascontiguousarray(p, np.float64)
+    if K2 is not None and not np.allclose(K, K2):
+        f = float(np.mean([K[0, 0], K[1, 1], K2[0, 0], K2[1, 1]]))
+        a, b = _normalised(a, K) * f, _normalised(b, K2) * f
+        K = np.array([[f, 0, 0], [0, f, 0], [0, 0, 1.0]])
     E, inl = cv2.findEssentialMat(a, b, K, cv2.USAC_MAGSAC, 0.999, 1.0)
     if E is None or E.shape != (3, 3):
         return None
@@ -736,8 +753,9 @@ def object_bounds(X: np.ndarray, max_radius: float, ratio: float = 2.0):
 class Optimiser:
     """The CT-NeRF schedule over one image sequence (paper §3.3-3.5).
 
-    images [N,H,W,3] (training resolution), K [3,3], cfg: Config, matcher(i, j) -> (q, p, conf) in
-    training-resolution pixels.  The stages are methods named after the paper's concepts.
+    images [N,H,W,3] (training resolution), K [3,3] (shared) or [N,3,3] (per frame), cfg: Config,
+    matcher(i, j) -> (q, p, conf) in training-resolution pixels.  The stages are methods named after the
+    paper's concepts.
     """
 
     def __init__(self, images, K, cfg, matcher, callback=None, gt_depth=None):
@@ -745,8 +763,11 @@ class Optimiser:
         self.dev = torch.device(cfg.device)
         self.images = torch.as_tensor(np.asarray(images), dtype=torch.float32, device=self.dev)
         self.N, self.H, self.W = self.images.shape[:3]
-        self.K = torch.as_tensor(np.asarray(K), dtype=torch.float32, device=self.dev)
-        self.K_np = np.asarray(K, np.float64)
+        K = np.asarray(K, np.float64)
+        self.Ks_np = np.repeat(K[None], self.N, 0) if K.shape == (3, 3) else K.copy()  # [N,3,3]
+        if self.Ks_np.shape != (self.N, 3, 3):
+            raise ValueError(f"K must be [3,3] or [{self.N},3,3], got {K.shape}")
+        self.Ks = torch.as_tensor(self.Ks_np, dtype=torch.float32, device=self.dev)  # [N,3,3]
         self.matcher = matcher
         self.callback = callback
         self.gt_depth = gt_depth  # diagnostics only (never a training signal)
@@ -816,7 +837,7 @@ class Optimiser:
         pf = photo_frames if photo_frames is not None else frames
         fi, uv, (r, c) = random_pixels(self.N, self.W, self.H, cfg.batch_rays, self.gen, pf)
         c2w = self.poses(fi)
-        o, d = pixel_rays(uv, c2w, self.K)
+        o, d = pixel_rays(uv, c2w, self.Ks[fi])
         out = render_rays(self.field, o, d, self.box, self.near, self.far, cfg.n_samples, alpha, True, cfg.white_bg,
                           self.gen)
         l_photo = photometric_loss(out["rgb"], self.images[fi, r, c])
@@ -835,12 +856,13 @@ class Optimiser:
                     i1.append(torch.full((len(q),), a)), i2.append(torch.full((len(q),), b))
             if qs:
                 q, p, cc = torch.cat(qs), torch.cat(ps), torch.cat(cs)
-                P1, P2 = self.poses(torch.cat(i1)), self.poses(torch.cat(i2))
-                l_rp, _, _ = reprojection_loss(self.field, q, p, cc, P1, P2, self.K, self.box, self.near, self.far,
-                                               cfg.n_samples, alpha, cfg.reproj_cap, self.gen)
+                j1, j2 = torch.cat(i1), torch.cat(i2)
+                P1, P2, K1, K2 = self.poses(j1), self.poses(j2), self.Ks[j1], self.Ks[j2]
+                l_rp, _, _ = reprojection_loss(self.field, q, p, cc, P1, P2, K1, self.box, self.near, self.far,
+                                               cfg.n_samples, alpha, cfg.reproj_cap, self.gen, K2=K2)
                 loss = loss + cfg.reproj_weight * l_rp
                 if cfg.epipolar_weight > 0:
-                    loss = loss + cfg.epipolar_weight * epipolar_error(q, p, cc, P1, P2, self.K, cfg.reproj_cap)
+                    loss = loss + cfg.epipolar_weight * epipolar_error(q, p, cc, P1, P2, K1, cfg.reproj_cap, K2)
         return loss, float(l_photo.detach()), float(l_rp.detach())
 
     def _optimise(self, name: str, frame: int, iters: int, pose_frames: list, loss_frames: list, train_field: bool,
@@ -913,7 +935,7 @@ class Optimiser:
         if not qs:
             return {}
         q = torch.cat(qs)[:512]
-        o, d = pixel_rays(q, self.poses([frame] * len(q)), self.K)
+        o, d = pixel_rays(q, self.poses([frame] * len(q)), self.Ks[frame])
         z = render_rays(self.field, o, d, self.box, self.near, self.far, self.cfg.n_samples, self.alpha_incremental(),
                         False)["depth"].cpu().numpy()
         ij = np.clip(np.floor(q.cpu().numpy()).astype(int), 0, [self.W - 1, self.H - 1])
@@ -930,7 +952,7 @@ class Optimiser:
         scale = 1.0
         # the run's unit: the median depth of the first pair's triangulated matches (RGB only)
         q, p, c = self.pair(init[0], init[1])
-        first = essential_init(q.numpy(), p.numpy(), self.K_np) if len(q) >= 8 else None
+        first = essential_init(q.numpy(), p.numpy(), self.Ks_np[init[0]], self.Ks_np[init[1]]) if len(q) >= 8 else None
         if first is not None:
             scale = 1.0 / first[1]
             b = object_bounds(first[3] * scale, cfg.box_radius) if cfg.bounds == "auto" else None
@@ -942,7 +964,7 @@ class Optimiser:
         prev = torch.eye(4)
         for n, k in enumerate(init[1:], 1):
             q, p, c = self.pair(init[n - 1], k)
-            rel = essential_init(q.numpy(), p.numpy(), self.K_np)
+            rel = essential_init(q.numpy(), p.numpy(), self.Ks_np[init[n - 1]], self.Ks_np[k])
             c2w = prev.clone()
             if rel is not None:
                 R_rel = torch.tensor(rel[0][:3, :3], dtype=torch.float32)
@@ -979,7 +1001,7 @@ class Optimiser:
                 continue
             with torch.no_grad():
                 Pa = self.poses([a] * len(q))
-                o, d = pixel_rays(q, Pa, self.K)
+                o, d = pixel_rays(q, Pa, self.Ks[a])
                 z = render_rays(self.field, o, d, self.box, self.near, self.far, self.cfg.n_samples,
                                 self.alpha_incremental(), False)["depth"]
             Xs.append((o + z[:, None] * d).numpy())
@@ -989,7 +1011,7 @@ class Optimiser:
             return start
         X, p_all = np.concatenate(Xs), np.concatenate(ps)
         cands = {}
-        res = pnp_init(X, p_all, self.K_np)
+        res = pnp_init(X, p_all, self.Ks_np[i])
         if res is None:
             self.init_info[i] = f"previous (PnP failed on {len(X)} points)"
         elif rotation_error_deg(res[0][:3, :3], start[:3, :3].numpy()) > 45:  # a flip far from the previous pose
@@ -997,10 +1019,10 @@ class Optimiser:
         else:
             cands["pnp"] = (torch.tensor(res[0], dtype=torch.float32), f"{res[1]}/{len(X)} inliers")
         if self.cfg.track_init == "best" and ms and ms[0][0] == prev:
-            rel = essential_init(ms[0][1].numpy(), ms[0][2].numpy(), self.K_np)
+            rel = essential_init(ms[0][1].numpy(), ms[0][2].numpy(), self.Ks_np[prev], self.Ks_np[i])
             if rel is not None:
                 R = start[:3, :3].double().numpy() @ rel[0][:3, :3]
-                cr = centre_given_rotation(X, p_all, self.K_np, R)
+                cr = centre_given_rotation(X, p_all, self.Ks_np[i], R)
                 if cr is not None:
                     c2w = np.eye(4)
                     c2w[:3, :3], c2w[:3, 3] = R, cr[0]
@@ -1014,7 +1036,7 @@ class Optimiser:
         scores = {}
         with torch.no_grad():
             for name, (c2w, _) in cands.items():
-                d = torch.cat([sampson_px(q, p, self.poses([a])[0], c2w, self.K) for a, q, p in ms])
+                d = torch.cat([sampson_px(q, p, self.poses([a])[0], c2w, self.Ks[a], self.Ks[i]) for a, q, p in ms])
                 scores[name] = float(d.median())
         name = min(scores, key=scores.get)
         self.init_info[i] = f"{name} ({cands[name][1]}; median Sampson px " + \
@@ -1150,7 +1172,8 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
         gt_depth=None, progress: bool = True) -> Result:
     """The whole method: init -> for each frame: track -> window BA -> global BA -> post.
 
-    images [N,H,W,3] in [0,1], K [3,3], cfg a Config, matcher(i, j) -> (q [M,2], p [M,2], conf [M]).
+    images [N,H,W,3] in [0,1], K [3,3] or per frame [N,3,3], cfg a Config, matcher(i, j) -> (q [M,2], p [M,2],
+    conf [M]).
     ``checkpoint_fn(state)`` is called after every added frame and at the end; ``resume_state`` continues
     from such a state.  ``callback(entry, optimiser)`` is called after every stage.  ``gt_depth``
     [N,H,W] enables the rendered-depth diagnostic in the log (never used for training).

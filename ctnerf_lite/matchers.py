@@ -5,8 +5,9 @@ the cameras' pixel convention (pixel centres at +0.5; OpenCV keypoints sit at in
 centres and are converted here, once).  Confidences lie in (0, 1].
 
 Methods
-  sift       OpenCV SIFT, Lowe ratio test, mutual nearest neighbours, USAC_MAGSAC fundamental
-             matrix check; confidence = 1 - ratio.
+  sift       OpenCV SIFT (features once per image, at most 4000 each), nearest neighbours as one
+             batched matmul, Lowe ratio test, mutual check, USAC_MAGSAC fundamental matrix check;
+             confidence = 1 - ratio.
   dense      OpenCV DIS optical flow in both directions; forward-backward consistency gives
              the confidence exp(-(e / sigma)^2); matches off the epipolar geometry (fundamental
              matrix from SIFT) are dropped.  Dense, like DKM.
@@ -57,41 +58,85 @@ def upsample_factor(width: int, below: int = 320) -> int:
 # ----------------------------------------------------------------------------- sift
 
 
-def match_sift(img1, img2, ratio: float = 0.8, ransac_px: float = 1.0, upsample_below: int = 480,
-               contrast: float = 0.005, mutual: bool = True):
-    """SIFT + ratio test + mutual NN + MAGSAC.  -> q [M,2], p [M,2], conf [M] = 1 - d1/d2."""
+_FEATURES: dict = {}  # (image hash, settings) -> (keypoints [K,2], descriptors [K,128]); features once per image
+_FEATURES_MAX = 256
+
+
+def _image_hash(a: np.ndarray) -> str:
+    h = hashlib.sha1(str(a.shape).encode())
+    h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def sift_features(img, upsample_below: int = 480, contrast: float = 0.005, max_keypoints: int = 4000):
+    """SIFT keypoints and descriptors of one image, computed once and kept in memory.
+
+    The image is upsampled (integer factor) when narrower than ``upsample_below``; at most ``max_keypoints``
+    (the strongest responses) are kept.  -> kp [K,2] in input pixels (+0.5 centres), desc [K,128] float32.
+    """
     import cv2
 
-    a, b = _to_numpy(img1), _to_numpy(img2)
+    a = _to_numpy(img)
+    key = (_image_hash(a), upsample_below, contrast, max_keypoints)
+    if key in _FEATURES:
+        return _FEATURES[key]
     s = upsample_factor(a.shape[1], upsample_below)
-    sift = cv2.SIFT_create(nfeatures=0, contrastThreshold=contrast)
-    k1, d1 = sift.detectAndCompute(_gray_u8(a, s), None)
-    k2, d2 = sift.detectAndCompute(_gray_u8(b, s), None)
+    sift = cv2.SIFT_create(nfeatures=max_keypoints if max_keypoints > 0 else 0, contrastThreshold=contrast)
+    kps, desc = sift.detectAndCompute(_gray_u8(a, s), None)
+    if desc is None or len(kps) == 0:
+        out = (np.zeros((0, 2)), np.zeros((0, 128), np.float32))
+    else:
+        if max_keypoints > 0 and len(kps) > max_keypoints:  # OpenCV can return a few more (ties, orientations)
+            order = np.argsort([-k.response for k in kps], kind="stable")[:max_keypoints]
+            kps, desc = [kps[i] for i in order], desc[order]
+        out = ((np.array([k.pt for k in kps]) + 0.5) / s, desc.astype(np.float32))  # integer centres -> +0.5
+    if len(_FEATURES) >= _FEATURES_MAX:
+        _FEATURES.pop(next(iter(_FEATURES)))
+    _FEATURES[key] = out
+    return out
+
+
+def match_descriptors(d1: np.ndarray, d2: np.ndarray, ratio: float = 0.8, mutual: bool = True):
+    """Nearest neighbours by L2 distance as one batched matmul (torch), Lowe's ratio test, mutual check.
+
+    d1 [K1,D], d2 [K2,D] -> indices i1 [M], i2 [M] and the ratio d_1st / d_2nd [M].
+    """
+    import torch
+
+    if len(d1) < 2 or len(d2) < 2:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
+    a, b = torch.from_numpy(np.asarray(d1, np.float32)), torch.from_numpy(np.asarray(d2, np.float32))
+    dist = torch.cdist(a[None], b[None])[0]  # [K1, K2]
+    top = dist.topk(2, dim=1, largest=False)
+    d_1, d_2, j = top.values[:, 0], top.values[:, 1], top.indices[:, 0]
+    ok = (d_2 > 0) & (d_1 < ratio * d_2)
+    if mutual:
+        ok &= dist.argmin(0)[j] == torch.arange(len(a))
+    i1 = torch.nonzero(ok)[:, 0]
+    return i1.numpy(), j[i1].numpy(), (d_1[i1] / d_2[i1]).numpy().astype(np.float64)
+
+
+def match_sift(img1, img2, ratio: float = 0.8, ransac_px: float = 1.0, upsample_below: int = 480,
+               contrast: float = 0.005, mutual: bool = True, max_keypoints: int = 4000, return_index: bool = False):
+    """SIFT (once per image) + ratio test + mutual NN + MAGSAC.  -> q [M,2], p [M,2], conf [M] = 1 - d1/d2.
+
+    With ``return_index`` also the keypoint indices (i1 [M], i2 [M]) into each image's ``sift_features``.
+    """
+    import cv2
+
+    (k1, d1), (k2, d2) = (sift_features(x, upsample_below, contrast, max_keypoints) for x in (img1, img2))
+    i1, i2, r = match_descriptors(d1, d2, ratio, mutual)
     empty = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
-    if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
+    empty = empty + ((np.zeros(0, int), np.zeros(0, int)) if return_index else ())
+    if len(i1) < 8:
         return empty
-    bf = cv2.BFMatcher(cv2.NORM_L2)
-    fwd = bf.knnMatch(d1, d2, k=2)
-    back = {m[0].queryIdx: m[0].trainIdx for m in bf.knnMatch(d2, d1, k=1) if m} if mutual else None
-    qi, pi, conf = [], [], []
-    for m in fwd:
-        if len(m) < 2 or m[1].distance <= 0:
-            continue
-        r = m[0].distance / m[1].distance
-        if r < ratio and (back is None or back.get(m[0].trainIdx) == m[0].queryIdx):
-            qi.append(m[0].queryIdx)
-            pi.append(m[0].trainIdx)
-            conf.append(1.0 - r)
-    if len(qi) < 8:
-        return empty
-    q = (np.array([k1[i].pt for i in qi]) + 0.5) / s  # OpenCV integer centres -> +0.5, then unscale
-    p = (np.array([k2[i].pt for i in pi]) + 0.5) / s
-    conf = np.array(conf)
+    q, p, conf = k1[i1], k2[i2], 1.0 - r
     _F, inl = cv2.findFundamentalMat(q, p, cv2.USAC_MAGSAC, ransac_px, 0.9999, 10000)
     if inl is None:
         return empty
     keep = inl.ravel().astype(bool)
-    return q[keep], p[keep], conf[keep]
+    out = (q[keep], p[keep], conf[keep])
+    return out + ((i1[keep], i2[keep]) if return_index else ())
 
 
 # ----------------------------------------------------------------------------- dense
@@ -294,14 +339,17 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("CTNERF_CACHE", Path.home() / ".cache" / "ctnerf-lite")) / "matches"
 
 
+CACHE_VERSION = 2  # bump when a matcher's output changes for the same settings
+
+
 def cache_key(img1, img2, method: str, kw: dict) -> str:
-    """Hash of both images' bytes and the matcher settings."""
+    """Hash of both images' bytes, the matcher settings and the cache version."""
     h = hashlib.sha1()
     for im in (img1, img2):
         a = np.ascontiguousarray(_to_numpy(im))
         h.update(str(a.shape).encode())
         h.update(a.tobytes())
-    h.update(json.dumps({"method": method, **kw}, sort_keys=True, default=str).encode())
+    h.update(json.dumps({"method": method, "version": CACHE_VERSION, **kw}, sort_keys=True, default=str).encode())
     return h.hexdigest()
 
 

@@ -8,8 +8,11 @@ Detected from the folder, in this order:
 ``cams_meta.npy``               Free-Dataset (F2-NeRF): c2w 3x4 (NeRF axes), K, k1 k2 p1 p2, near, far
 ``poses_bounds.npy``            LLFF (with ``images`` or ``images_N``)
 ``*_par.txt``                   Middlebury multi-view (x = K [R|t] X)
+``cameras.npz`` (+ ``image/``)   IDR / NeuS / VolSDF: ``world_mat_i`` = K [R|t], ``scale_mat_i``
 ``sparse/0``, ``sparse``        COLMAP model, text or binary (``cameras``, ``images``)
 a folder of images              no poses; needs ``fov_deg=`` for K
+
+Every reader returns per-frame intrinsics (``Scene.Ks``); frames may differ.
 ==============================  ======================================================
 """
 from __future__ import annotations
@@ -51,21 +54,27 @@ def read_image(path) -> np.ndarray:
 
 
 def read_images(paths, K=None, dist=None) -> np.ndarray:
-    """Read a list of images of one size -> float32 [N,H,W,3]; undistorts when ``dist`` is non-zero."""
+    """Read a list of images of one size -> float32 [N,H,W,3]; undistorts when ``dist`` is non-zero.
+
+    K [3,3] or [N,3,3] and dist [4] or [N,4] (k1 k2 p1 p2): one camera or one per image.
+    """
     import cv2
 
     if not paths:
         raise SceneError("no images to read")
+    n = len(paths)
+    Ks = None if K is None else np.broadcast_to(np.asarray(K, np.float64), (n, 3, 3))
+    dists = None if dist is None else np.broadcast_to(np.asarray(dist, np.float64), (n, 4))
     out, first = [], None
-    for p in paths:
+    for k, p in enumerate(paths):
         im = read_image(p)
         if first is None:
             first = (im.shape, p)
         elif im.shape != first[0]:
             raise SceneError(f"{p}: image size {im.shape[1]}x{im.shape[0]} differs from "
                              f"{first[0][1]}x{first[0][0]} of {first[1]} (mixed image sizes)")
-        if dist is not None and np.any(np.abs(dist) > 0):
-            im = cv2.undistort(im, K, np.asarray(dist, np.float64), newCameraMatrix=K)
+        if dists is not None and np.any(np.abs(dists[k]) > 0):
+            im = cv2.undistort(im, Ks[k], np.ascontiguousarray(dists[k]), newCameraMatrix=Ks[k])
         out.append(im)
     return np.stack(out).astype(np.float32)
 
@@ -118,9 +127,13 @@ def read_transforms_json(path: Path) -> Scene:
         meta = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise SceneError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise SceneError(f"{path}: expected a JSON object with 'frames', got {type(meta).__name__}")
     frames = meta.get("frames")
     if not frames:
         raise SceneError(f"{path}: no 'frames' listed")
+    if not isinstance(frames, list) or not all(isinstance(fr, dict) for fr in frames):
+        raise SceneError(f"{path}: 'frames' must be a list of objects")
     root = path.parent
     found, missing = [], 0
     for fr in frames:
@@ -138,12 +151,12 @@ def read_transforms_json(path: Path) -> Scene:
     found.sort(key=lambda pf: natural_key(Path(pf[1]["file_path"]).name))
     first = read_image(found[0][0])
     size = (first.shape[1], first.shape[0])
-    Ks = [_intrinsics_from_json(meta, fr, size, path) for _, fr in found]
-    K, dist = Ks[0]
-    for (p, _), (Ki, di) in zip(found, Ks):
-        if not (np.allclose(Ki, K) and np.allclose(di, dist)):
-            raise SceneError(f"{path}: frame {p.name} has different intrinsics; one camera is supported")
-    images = read_images([p for p, _ in found], K, dist)
+    try:
+        cams = [_intrinsics_from_json(meta, fr, size, path) for _, fr in found]
+    except (TypeError, ValueError) as e:
+        raise SceneError(f"{path}: intrinsics are not numbers ({e})") from None
+    Ks, dists = np.stack([c[0] for c in cams]), np.stack([c[1] for c in cams])  # per frame
+    images = read_images([p for p, _ in found], Ks, dists)
     c2w = None
     if all("transform_matrix" in fr for _, fr in found):
         c2w = gl_to_cv(np.array([fr["transform_matrix"] for _, fr in found], np.float64))
@@ -151,7 +164,7 @@ def read_transforms_json(path: Path) -> Scene:
     if all("depth_file_path" in fr for _, fr in found):
         scale = float(meta.get("depth_unit_scale_factor", 1.0))
         depth = np.stack([_read_depth(root / fr["depth_file_path"], scale) for _, fr in found])
-    return Scene(images, K, c2w, [p.stem for p, _ in found], [fr["file_path"] for _, fr in found], root, depth,
+    return Scene(images, Ks, c2w, [p.stem for p, _ in found], [fr["file_path"] for _, fr in found], root, depth,
                  None, "nerfstudio" if "fl_x" in meta or "fl_x" in found[0][1] else "blender/instant-ngp",
                  {"source": str(path)})
 
@@ -258,15 +271,15 @@ def read_colmap(model_dir: Path, images_dir: Path | None = None) -> Scene:
                       f"{images_dir})", stacklevel=3)
     if not present:
         raise SceneError(f"{images_dir}: none of the {len(ims)} images of the COLMAP model exists")
-    Ks = {cid: _colmap_K(m, prm, model_dir) for cid, (m, _w, _h, prm) in cams.items()}
-    used = {r[3] for r in present}
-    K, dist = Ks[next(iter(used))]
-    for cid in used:
-        if not (np.allclose(Ks[cid][0], K) and np.allclose(Ks[cid][1], dist)):
-            raise SceneError(f"{model_dir}: several different cameras; one camera is supported")
-    images = read_images([images_dir / r[0] for r in present], K, dist)
+    missing = {r[3] for r in present} - set(cams)
+    if missing:
+        raise SceneError(f"{model_dir}: images refer to camera id(s) {sorted(missing)} that cameras.* lacks")
+    cam_K = {cid: _colmap_K(m, prm, model_dir) for cid, (m, _w, _h, prm) in cams.items()}
+    Ks = np.stack([cam_K[r[3]][0] for r in present])  # [N,3,3]: one camera per image, shared or not
+    dists = np.stack([cam_K[r[3]][1] for r in present])
+    images = read_images([images_dir / r[0] for r in present], Ks, dists)
     c2w = np.stack([w2c_to_c2w(_qvec_to_R(q), t) for _, q, t, _ in present])
-    return Scene(images, K, c2w, [Path(r[0]).stem for r in present], [r[0] for r in present],
+    return Scene(images, Ks, c2w, [Path(r[0]).stem for r in present], [r[0] for r in present],
                  images_dir.parent, None, None, "colmap", {"source": str(model_dir)})
 
 
@@ -313,11 +326,9 @@ def read_middlebury(par: Path) -> Scene:
     rows.sort(key=lambda t: natural_key(t[0]))
     vals = np.array([[float(v) for v in t[1:]] for t in rows])
     Ks, Rs, ts = vals[:, :9].reshape(-1, 3, 3), vals[:, 9:18].reshape(-1, 3, 3), vals[:, 18:21]
-    if not np.allclose(Ks, Ks[0]):
-        raise SceneError(f"{par}: the images have different K; one camera is supported")
     images = read_images([root / t[0] for t in rows])
     c2w = np.stack([w2c_to_c2w(R, t) for R, t in zip(Rs, ts)])
-    return Scene(images, Ks[0].copy(), c2w, [Path(t[0]).stem for t in rows], [t[0] for t in rows], root,
+    return Scene(images, Ks, c2w, [Path(t[0]).stem for t in rows], [t[0] for t in rows], root,
                  None, None, "middlebury", {"source": str(par)})
 
 
@@ -332,20 +343,88 @@ def read_free(root: Path) -> Scene:
     c2w_gl = np.tile(np.eye(4), (len(meta), 1, 1))
     c2w_gl[:, :3, :4] = meta[:, :12].reshape(-1, 3, 4)
     Ks, dist = meta[:, 12:21].reshape(-1, 3, 3), meta[:, 21:25]
-    if not (np.allclose(Ks, Ks[0]) and np.allclose(dist, dist[0])):
-        raise SceneError(f"{root / 'cams_meta.npy'}: the images have different intrinsics; one camera is supported")
-    images = read_images(files, Ks[0], dist[0])
+    images = read_images(files, Ks, dist)
     bds = meta[:, 25:27]
-    return Scene(images, Ks[0].copy(), gl_to_cv(c2w_gl), [p.stem for p in files],
+    return Scene(images, Ks, gl_to_cv(c2w_gl), [p.stem for p in files],
                  [str(p.relative_to(root)) for p in files], root, None, (float(bds.min()), float(bds.max())),
                  "free", {"source": str(root / "cams_meta.npy")})
+
+
+def decompose_projection(P: np.ndarray):
+    """A 3x4 (or 4x4) projection x ~ K [R|t] X -> (K [3,3] with K[2,2] = 1 and a positive diagonal, c2w [4,4]).
+
+    P is defined up to scale, sign included: a negative scale is removed first (det of its left 3x3 must be > 0
+    for a camera in front), then OpenCV's RQ decomposition gives K and R, and the signs of K's columns are moved
+    into R.  The centre is the null vector of P: C = -M^-1 p4.
+    """
+    import cv2
+
+    P = np.asarray(P, np.float64)[:3, :4]
+    M = P[:, :3]
+    if abs(np.linalg.det(M)) < 1e-300 or not np.isfinite(P).all():
+        raise ValueError("degenerate projection matrix")
+    if np.linalg.det(M) < 0:
+        P, M = -P, -M
+    K, R = cv2.decomposeProjectionMatrix(P)[:2]
+    D = np.diag(np.sign(np.diag(K)))
+    K, R = K @ D, D @ R  # K D D R = K R, with K's diagonal now positive
+    K = K / K[2, 2]
+    C = -np.linalg.solve(M, P[:, 3])
+    c2w = np.eye(4)
+    c2w[:3, :3], c2w[:3, 3] = R.T, C
+    return K, c2w
+
+
+def read_idr(root: Path) -> Scene:
+    """IDR / NeuS / VolSDF: ``cameras.npz`` (or ``cameras_sphere.npz``) + ``image/`` (or ``images/``).
+
+    ``world_mat_i`` = K [R|t] (world -> pixels) per view i, decomposed into a per-frame K and an OpenCV c2w in
+    the dataset's world units.  These datasets cast rays through integer pixel coordinates (pixel centres at
+    0, 1, ...), so the principal point moves by +0.5 into this package's convention.  ``scale_mat_i`` (unit
+    sphere around the object -> world) is kept in ``meta['bounding_sphere']`` as (centre [3], radius): it comes
+    from ground truth, so it is for reports only, never for training.
+    """
+    cam_file = next((root / n for n in ("cameras.npz", "cameras_sphere.npz") if (root / n).is_file()), None)
+    if cam_file is None:
+        raise SceneError(f"{root}: no cameras.npz or cameras_sphere.npz")
+    try:
+        cams = dict(np.load(cam_file))
+    except Exception as e:  # a truncated or foreign file
+        raise SceneError(f"{cam_file}: cannot be read as an npz archive ({e})") from None
+    ids = sorted(int(k[len("world_mat_"):]) for k in cams if k.startswith("world_mat_") and "inv" not in k)
+    if not ids:
+        raise SceneError(f"{cam_file}: no world_mat_i entries")
+    folder = next((root / n for n in ("image", "images") if (root / n).is_dir()), None)
+    if folder is None:
+        raise SceneError(f"{root}: no image/ or images/ folder beside {cam_file.name}")
+    files = _list_images(folder)
+    if len(files) != len(ids):
+        raise SceneError(f"{folder}: {len(files)} images but {cam_file.name} has {len(ids)} world_mat entries")
+    Ks, c2ws = [], []
+    for i in ids:
+        try:
+            K, c2w = decompose_projection(cams[f"world_mat_{i}"])
+        except ValueError as e:
+            raise SceneError(f"{cam_file}: world_mat_{i}: {e}") from None
+        K[0, 2] += 0.5
+        K[1, 2] += 0.5
+        Ks.append(K)
+        c2ws.append(c2w)
+    meta = {"source": str(cam_file)}
+    if f"scale_mat_{ids[0]}" in cams:
+        S = np.asarray(cams[f"scale_mat_{ids[0]}"], np.float64)
+        meta["bounding_sphere"] = (S[:3, 3].tolist(), float(S[0, 0]))
+    images = read_images(files)
+    return Scene(images, np.stack(Ks), np.stack(c2ws), [p.stem for p in files],
+                 [str(p.relative_to(root)) for p in files], root, None, None, "idr", meta)
 
 
 def read_image_folder(folder: Path, fov_deg: float | None) -> Scene:
     """A plain folder of images (no poses).  K from ``fov_deg`` (horizontal field of view)."""
     files = _list_images(folder)
     if fov_deg is None:
-        raise SceneError(f"{folder}: a plain image folder has no intrinsics; pass fov_deg= (horizontal, degrees)")
+        raise SceneError(f"{folder}: a plain image folder has no intrinsics; give its horizontal field of view "
+                         f"(--fov-deg on the command line, fov_deg= in Python)")
     images = read_images(files)
     h, w = images.shape[1:3]
     f = 0.5 * w / math.tan(math.radians(fov_deg) / 2)
@@ -374,6 +453,8 @@ def detect_format(path) -> str:
         return "blender"
     if (path / "cams_meta.npy").is_file():
         return "free"
+    if (path / "cameras.npz").is_file() or (path / "cameras_sphere.npz").is_file():
+        return "idr"
     if (path / "poses_bounds.npy").is_file():
         return "llff"
     if list(path.glob("*_par.txt")):
@@ -383,7 +464,7 @@ def detect_format(path) -> str:
             return "colmap"
     if (path / "images").is_dir() or _list_images(path):
         return "images"
-    raise SceneError(f"{path}: no known scene layout (transforms.json, poses_bounds.npy, cams_meta.npy, "
+    raise SceneError(f"{path}: no known scene layout (transforms.json, poses_bounds.npy, cams_meta.npy, cameras.npz, "
                      f"*_par.txt, COLMAP sparse/ or images)")
 
 
@@ -408,6 +489,8 @@ def load_scene(path, *, downscale: float | None = 1, width: int | None = None, s
         scene = read_free(path)
     elif fmt == "llff":
         scene = read_llff(path)
+    elif fmt == "idr":
+        scene = read_idr(path)
     elif fmt == "middlebury":
         scene = read_middlebury(path if path.is_file() else sorted(path.glob("*_par.txt"))[0])
     elif fmt == "colmap":

@@ -1,7 +1,7 @@
 """The one scene structure every reader returns, and the axis conventions in one place.
 
 Inside ctnerf-lite a camera pose is a camera-to-world 4x4 ``c2w`` in **OpenCV camera axes**
-(x right, y down, z forward); pixel centres are at +0.5; intrinsics are one pinhole ``K``.
+(x right, y down, z forward); pixel centres are at +0.5; intrinsics are a pinhole ``K`` per frame (``Scene.Ks``).
 The conversions from the other conventions live here and nowhere else.
 """
 from __future__ import annotations
@@ -61,10 +61,14 @@ class SceneError(ValueError):
 
 @dataclass
 class Scene:
-    """An ordered image sequence with one pinhole camera and, when the folder has them, poses."""
+    """An ordered image sequence with a pinhole camera per frame and, when the folder has them, poses.
+
+    ``Ks`` is always [N,3,3] (a [3,3] given to the constructor is shared by every frame); ``K`` is the one
+    [3,3] matrix when every frame shares it, else None.
+    """
 
     images: np.ndarray  #: float32 [N, H, W, 3] in [0, 1]
-    K: np.ndarray  #: float64 [3, 3] pinhole intrinsics (pixel centres at +0.5)
+    Ks: np.ndarray  #: float64 [N, 3, 3] pinhole intrinsics per frame (pixel centres at +0.5)
     c2w: np.ndarray | None  #: float64 [N, 4, 4] camera-to-world, OpenCV axes; None without poses
     names: list[str]  #: image file stems in sequence order (natural sort)
     file_paths: list[str]  #: each image's path as written in the input (relative to ``root``)
@@ -78,6 +82,16 @@ class Scene:
         n = len(self.images)
         if self.images.ndim != 4 or self.images.shape[-1] != 3:
             raise SceneError(f"images must be [N,H,W,3], got {self.images.shape}")
+        Ks = np.asarray(self.Ks, np.float64)
+        self.Ks = np.repeat(Ks[None], n, 0) if Ks.shape == (3, 3) else Ks.copy()
+        if self.Ks.shape != (n, 3, 3):
+            raise SceneError(f"intrinsics must be [3,3] or [{n},3,3], got {Ks.shape}")
+        f = self.Ks[:, [0, 1], [0, 1]]
+        if not (np.isfinite(self.Ks).all() and (f > 0).all()):
+            bad = int(np.flatnonzero(~(np.isfinite(self.Ks).all((1, 2)) & (f > 0).all(1)))[0])
+            name = self.names[bad] if bad < len(self.names) else bad
+            raise SceneError(f"{self.meta.get('source', 'scene')}: frame {name} has invalid intrinsics (focal "
+                             f"lengths must be finite and > 0): {self.Ks[bad].tolist()}")
         if len(self.names) != n or len(self.file_paths) != n:
             raise SceneError("names / file_paths do not match the number of images")
         if self.c2w is not None and self.c2w.shape != (n, 4, 4):
@@ -89,6 +103,16 @@ class Scene:
         return len(self.images)
 
     @property
+    def K(self) -> np.ndarray | None:
+        """The shared [3,3] intrinsics when every frame has the same, else None (use ``Ks``)."""
+        return self.Ks[0] if np.allclose(self.Ks, self.Ks[0], rtol=1e-9, atol=1e-9) else None
+
+    @property
+    def shared_K(self) -> bool:
+        """True when every frame has the same intrinsics."""
+        return self.K is not None
+
+    @property
     def size(self) -> tuple[int, int]:
         """(width, height) in pixels."""
         return int(self.images.shape[2]), int(self.images.shape[1])
@@ -96,7 +120,7 @@ class Scene:
     def subset(self, idx) -> "Scene":
         """A new Scene with the frames ``idx`` (a slice or a list of indices)."""
         idx = list(range(len(self)))[idx] if isinstance(idx, slice) else list(idx)
-        return Scene(self.images[idx], self.K.copy(), None if self.c2w is None else self.c2w[idx],
+        return Scene(self.images[idx], self.Ks[idx], None if self.c2w is None else self.c2w[idx],
                      [self.names[i] for i in idx], [self.file_paths[i] for i in idx], self.root,
                      None if self.depth is None else self.depth[idx], self.bounds, self.format, dict(self.meta))
 
@@ -109,6 +133,10 @@ class Scene:
             raise SceneError("give either width or downscale, not both")
         if width is None and (downscale is None or downscale == 1):
             return self
+        if width is not None and int(width) < 8:
+            raise SceneError(f"width must be at least 8 pixels, got {width}")
+        if downscale is not None and not downscale > 0:
+            raise SceneError(f"downscale must be > 0, got {downscale}")
         w = int(width) if width is not None else int(round(W / downscale))
         h = int(round(H * w / W))
         sx, sy = w / W, h / H
@@ -116,18 +144,22 @@ class Scene:
         dep = None
         if self.depth is not None:
             dep = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA) for d in self.depth])
-        K = self.K.copy()
-        K[0] *= sx
-        K[1] *= sy
-        return Scene(imgs.astype(np.float32), K, self.c2w, self.names, self.file_paths, self.root, dep,
+        Ks = self.Ks.copy()
+        Ks[:, 0] *= sx  # continuous (+0.5) pixel coordinates scale exactly
+        Ks[:, 1] *= sy
+        return Scene(imgs.astype(np.float32), Ks, self.c2w, self.names, self.file_paths, self.root, dep,
                      self.bounds, self.format, dict(self.meta))
 
     def describe(self) -> str:
         """A few lines for humans (used by ``ctnerf-lite info``)."""
         W, H = self.size
-        K = self.K
+        K = self.Ks[0]
+        kline = f"fx={K[0, 0]:.3f} fy={K[1, 1]:.3f} cx={K[0, 2]:.3f} cy={K[1, 2]:.3f}"
+        if not self.shared_K:
+            f = self.Ks[:, 0, 0]
+            kline = f"per frame ({len(self)}); fx {f.min():.3f} .. {f.max():.3f}; frame 0: " + kline
         lines = [f"format   : {self.format}", f"frames   : {len(self)}", f"size     : {W}x{H}",
-                 f"K        : fx={K[0, 0]:.3f} fy={K[1, 1]:.3f} cx={K[0, 2]:.3f} cy={K[1, 2]:.3f}",
+                 f"K        : {kline}",
                  f"poses    : {'yes (OpenCV c2w)' if self.c2w is not None else 'no'}",
                  f"depth    : {'yes' if self.depth is not None else 'no'}"]
         if self.bounds is not None:

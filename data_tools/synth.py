@@ -14,6 +14,21 @@ Rendering is analytic ray casting in numpy (no GPU, no files). Colours are super
 
 Trajectories: ``orbit`` (full 360 deg, elevation varying), ``free`` (handheld-like: irregular
 speed, roll, wandering look-at point) and ``forward`` (LLFF-like, facing one side).
+
+Variants (``variant=``), each harder for a matcher or for the field than the default ``room``:
+
+==============  ==========================================================================
+``room``        the default: a room full of large objects, rich unique noise textures
+``weak``        weak texture: mostly plain surfaces, a few low-contrast blobs, no speckle
+``repetitive``  tiles, bricks and grids: periodic textures whose matches agree locally and are wrong
+``distant``     the walls 12x farther away (little parallax, far depth), the same objects
+``table``       small objects on a table in a plain room, cameras close around them
+``dark``        one object-centric group on a black background (no room): masks, no background depth
+``light``       the default room with the light turning and the exposure falling along the path
+==============  ==========================================================================
+
+Where a ray hits nothing (``dark``), the colour is the background and the depth is 0 (= no surface).
+The seed also shifts the textures and the orbit's phase, so seeds give different sequences.
 """
 from __future__ import annotations
 
@@ -79,13 +94,32 @@ def fbm(x: np.ndarray, octaves: int = 6, gain: float = 0.55) -> np.ndarray:
     return total / norm
 
 
-def _texture(points: np.ndarray, a, b, freq: float, salt: float) -> np.ndarray:
-    """Solid texture: two-colour blobs with edges at several scales, plus fine speckle.  [M,3] -> [M,3]."""
+def _texture(points: np.ndarray, a, b, freq: float, salt: float, style: str = "noise") -> np.ndarray:
+    """Solid texture.  [M,3] -> [M,3].
+
+    'noise': two-colour blobs with edges at several scales, plus fine speckle (the default: rich, unique).
+    'weak': mostly colour A, a few large blobs at 15 % contrast, no speckle (few, weak features).
+    'tiles': a periodic grid of tiles / bricks with dark grout and only a faint noise (repetitive).
+    """
+    a, b = np.asarray(a), np.asarray(b)
+    if style == "weak":
+        n = fbm(points * freq * 0.5 + salt, octaves=2)
+        m = np.clip((n - 0.6) * 3.0, 0.0, 1.0)
+        return np.clip(a[None] * (1 - 0.15 * m[:, None]) + 0.15 * b[None] * m[:, None], 0.0, 1.0)
+    if style == "tiles":
+        g = points * freq * 1.5
+        row = np.floor(g[:, 2])
+        cell = np.floor(g + np.stack([0.5 * (row % 2), 0.5 * (row % 2), np.zeros_like(row)], 1))  # bricks
+        frac = g - np.floor(g)
+        grout = (np.minimum(frac, 1 - frac) < 0.06).sum(1) >= 2  # lines where two coordinates near a seam
+        m = (cell.sum(1) % 2)[:, None]
+        col = a[None] * (1 - m) + b[None] * m
+        col = col * (0.93 + 0.14 * fbm(points * freq * 0.3 + salt, octaves=2))[:, None]
+        return np.clip(np.where(grout[:, None], 0.25 * col, col), 0.0, 1.0)
     p = points * freq + salt
     n = fbm(p, octaves=6)
     m = np.clip((n - 0.5) * 4.0 + 0.5, 0.0, 1.0)  # contrast curve: blobs with crisp edges
     fine = fbm(p * 4.0 + 3.7, octaves=3)  # high-frequency detail (visible at high resolution)
-    a, b = np.asarray(a), np.asarray(b)
     col = a[None] * (1 - m[:, None]) + b[None] * m[:, None]
     return np.clip(col * (0.7 + 0.6 * fine[:, None]), 0.0, 1.0)
 
@@ -113,6 +147,7 @@ def _hit_box(o, d, c, h, yaw):
     R = _rot_z(yaw)
     ol = (o - np.asarray(c)) @ R  # into the box frame (R^T x, row vectors)
     dl = d @ R
+    dl = np.where(np.abs(dl) < 1e-12, 1e-12, dl)  # axis-parallel rays: no 0/0
     h = np.asarray(h)
     with np.errstate(divide="ignore", invalid="ignore"):
         t1 = (-h - ol) / dl
@@ -157,10 +192,10 @@ def _hit_cylinder(o, d, c, r, z0, z1):
     return t, n
 
 
-def _hit_room(o, d):
+def _hit_room(o, d, lo=ROOM_LO, hi=ROOM_HI):
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_lo = (ROOM_LO - o) / d
-        t_hi = (ROOM_HI - o) / d
+        t_lo = (lo - o) / d
+        t_hi = (hi - o) / d
     t_exit_axis = np.where(d > 0, t_hi, t_lo)
     t_exit_axis = np.where(np.abs(d) < 1e-12, np.inf, t_exit_axis)
     axis = np.argmin(t_exit_axis, axis=1)
@@ -170,15 +205,71 @@ def _hit_room(o, d):
     return t, n, axis
 
 
-def cast(o: np.ndarray, d: np.ndarray):
-    """Cast rays against the scene.  o, d: [M, 3] (d need not be unit).
+VARIANTS = ("room", "weak", "repetitive", "distant", "table", "dark", "light")
 
-    Returns t [M] (ray parameter of the first hit, so the hit point is o + t d),
-    normals [M, 3] and albedo [M, 3].
+
+def _scaled_objects(scale: float, lift: float):
+    out = []
+    for kind, prm, a, b, freq in OBJECTS:
+        q = dict(prm)
+        if kind == "cylinder":
+            q.update(c=tuple(scale * v for v in prm["c"]), r=scale * prm["r"], z0=lift + scale * prm["z0"],
+                     z1=lift + scale * prm["z1"])
+        else:
+            c = np.asarray(prm["c"]) * scale
+            q["c"] = (c[0], c[1], c[2] + lift)
+            q.update({k: (scale * prm[k] if k == "r" else tuple(scale * v for v in prm[k])) for k in ("r", "h")
+                      if k in prm})
+        out.append((kind, q, a, b, freq / scale))
+    return out
+
+
+def scene_spec(variant: str = "room", seed: int = 0) -> dict:
+    """The scene of a variant: room box (or None), objects, texture style, background, where cameras look.
+
+    Keys: room_lo/room_hi [3] or None, objects (kind, params, colour A, colour B, frequency), style
+    ('noise' | 'weak' | 'tiles'), background [3], look_at [3], orbit_radius, orbit_height (centre, swing),
+    room_freq_scale, salt (texture offset from the seed), light (True: turning light / falling exposure).
     """
-    t, n, axis = _hit_room(o, d)
-    surf = np.where(axis == 2, np.where(d[:, 2] < 0, -1, -2), -3)  # -1 floor, -2 ceiling, -3 wall
-    for k, (kind, prm, *_rest) in enumerate(OBJECTS):
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant '{variant}' (use {', '.join(VARIANTS)})")
+    spec = dict(room_lo=ROOM_LO, room_hi=ROOM_HI, objects=OBJECTS, style="noise", background=np.zeros(3),
+                look_at=LOOK_AT, orbit_radius=3.6, orbit_height=(1.7, 0.6), room_freq_scale=1.0,
+                salt=23.0 * seed, light=False)
+    if variant == "weak":
+        spec["style"] = "weak"
+    elif variant == "repetitive":
+        spec["style"] = "tiles"
+    elif variant == "distant":
+        spec.update(room_lo=np.array([-45.0, -45.0, 0.0]), room_hi=np.array([45.0, 45.0, 40.0]),
+                    room_freq_scale=1 / 8)
+    elif variant == "table":
+        table = ("box", dict(c=(0.0, 0.0, 0.35), h=(1.1, 1.1, 0.35), yaw=0.0), (0.45, 0.30, 0.20),
+                 (0.30, 0.20, 0.12), 2.0)
+        spec.update(objects=[table] + _scaled_objects(0.4, 0.7), look_at=np.array([0.0, 0.0, 0.9]),
+                    orbit_radius=1.7, orbit_height=(1.55, 0.25))
+    elif variant == "dark":
+        spec.update(room_lo=None, room_hi=None, objects=OBJECTS[:3] + OBJECTS[4:5], orbit_radius=4.2,
+                    orbit_height=(1.6, 0.5))
+    elif variant == "light":
+        spec["light"] = True
+    return spec
+
+
+def cast(o: np.ndarray, d: np.ndarray, spec: dict | None = None):
+    """Cast rays against the scene (``spec`` from :func:`scene_spec`; default: the room).  o, d: [M, 3].
+
+    Returns t [M] (ray parameter of the first hit, so the hit point is o + t d; inf where nothing is hit),
+    normals [M, 3] and albedo [M, 3] (the background colour where nothing is hit).
+    """
+    spec = spec or scene_spec()
+    if spec["room_lo"] is not None:
+        t, n, axis = _hit_room(o, d, spec["room_lo"], spec["room_hi"])
+        surf = np.where(axis == 2, np.where(d[:, 2] < 0, -1, -2), -3)  # -1 floor, -2 ceiling, -3 wall
+    else:
+        t, n, surf = np.full(len(o), np.inf), np.zeros_like(d), np.full(len(o), -9)
+    objects = spec["objects"]
+    for k, (kind, prm, *_rest) in enumerate(objects):
         if kind == "sphere":
             tk, nk = _hit_sphere(o, d, prm["c"], prm["r"])
         elif kind == "box":
@@ -189,25 +280,29 @@ def cast(o: np.ndarray, d: np.ndarray):
         t = np.where(closer, tk, t)
         n = np.where(closer[:, None], nk, n)
         surf = np.where(closer, k, surf)
-    x = o + t[:, None] * d
+    x = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
     albedo = np.zeros_like(x)
-    for k, (_kind, _prm, a, b, freq) in enumerate(OBJECTS):
+    style, salt = spec["style"], spec["salt"]
+    for k, (_kind, _prm, a, b, freq) in enumerate(objects):
         m = surf == k
         if m.any():
-            albedo[m] = _texture(x[m], a, b, freq, salt=11.0 * k)
+            albedo[m] = _texture(x[m], a, b, freq, 11.0 * k + salt, style)
     for sid, name in ((-1, "floor"), (-2, "ceiling"), (-3, "wall")):
         m = surf == sid
         if m.any():
             a, b, freq = ROOM_PALETTE[name]
-            albedo[m] = _texture(x[m], a, b, freq, salt=-7.0 * sid)
+            albedo[m] = _texture(x[m], a, b, freq * spec["room_freq_scale"], -7.0 * sid + salt, style)
+    albedo[surf == -9] = spec["background"]
     return t, n, albedo
 
 
-def render(K: np.ndarray, c2w: np.ndarray, width: int, height: int, ss: int = 3):
-    """Render one view.  K [3,3], c2w [4,4] (OpenCV axes).
+def render(K: np.ndarray, c2w: np.ndarray, width: int, height: int, ss: int = 3, spec: dict | None = None,
+           light=LIGHT, gain: float = 1.0):
+    """Render one view.  K [3,3], c2w [4,4] (OpenCV axes); ``spec`` the scene (default the room), ``light`` a
+    unit direction and ``gain`` an exposure factor.
 
     Returns rgb float32 [H, W, 3] in [0, 1] (``ss`` x ``ss`` supersampled) and z-depth
-    float32 [H, W] of the ray through each pixel centre.
+    float32 [H, W] of the ray through each pixel centre (0 where the ray hits nothing).
     """
     R, c = c2w[:3, :3], c2w[:3, 3]
     Kinv = np.linalg.inv(K)
@@ -219,35 +314,38 @@ def render(K: np.ndarray, c2w: np.ndarray, width: int, height: int, ss: int = 3)
         return np.broadcast_to(c, d_cam.shape).copy(), d_cam @ R.T
 
     o, d = rays(0.5, 0.5)
-    depth, _, _ = cast(o, d)
+    depth, _, _ = cast(o, d, spec)
+    depth = np.where(np.isfinite(depth), depth, 0.0)
     rgb = np.zeros((height * width, 3))
     offs = (np.arange(ss) + 0.5) / ss
     for du in offs:
         for dv in offs:
             o, d = rays(du, dv)
-            _, n, albedo = cast(o, d)
-            shade = 0.35 + 0.65 * np.clip(n @ LIGHT, 0.0, 1.0)
+            t, n, albedo = cast(o, d, spec)
+            shade = np.where(np.isfinite(t), 0.35 + 0.65 * np.clip(n @ light, 0.0, 1.0), 1.0)
             rgb += albedo * shade[:, None]
-    rgb /= ss * ss
+    rgb = np.clip(rgb * gain / (ss * ss), 0.0, 1.0)
     return rgb.reshape(height, width, 3).astype(np.float32), depth.reshape(height, width).astype(np.float32)
 
 
-def true_matches(q: np.ndarray, K: np.ndarray, c2w1: np.ndarray, c2w2: np.ndarray, rel_tol: float = 0.01):
+def true_matches(q: np.ndarray, K: np.ndarray, c2w1: np.ndarray, c2w2: np.ndarray, rel_tol: float = 0.01,
+                 spec: dict | None = None):
     """Exact correspondences by ray casting: pixels q [M,2] of view 1 (+0.5 centres) -> p [M,2] in
     view 2, their z-depth z1 [M] in view 1, and visible [M] (in view 2's image and not occluded there).
     """
     R1, C1 = c2w1[:3, :3], c2w1[:3, 3]
     d = np.concatenate([q, np.ones((len(q), 1))], 1) @ np.linalg.inv(K).T @ R1.T
-    z1, _, _ = cast(np.broadcast_to(C1, d.shape).copy(), d)
-    X = C1 + z1[:, None] * d
+    z1, _, _ = cast(np.broadcast_to(C1, d.shape).copy(), d, spec)
+    hit = np.isfinite(z1)  # rays that see no surface (dark background) have no match
+    X = C1 + np.where(hit, z1, 1.0)[:, None] * d
     R2, C2 = c2w2[:3, :3], c2w2[:3, 3]
     xc = (X - C2) @ R2
     p = (xc @ K.T)[:, :2] / xc[:, 2:3]
     d2 = np.concatenate([p, np.ones((len(p), 1))], 1) @ np.linalg.inv(K).T @ R2.T
-    z2, _, _ = cast(np.broadcast_to(C2, d2.shape).copy(), d2)
+    z2, _, _ = cast(np.broadcast_to(C2, d2.shape).copy(), d2, spec)
     W, H = 2 * K[0, 2], 2 * K[1, 2]
     inside = (xc[:, 2] > 0) & (p[:, 0] >= 0) & (p[:, 0] <= W) & (p[:, 1] >= 0) & (p[:, 1] <= H)
-    visible = inside & (np.abs(z2 - xc[:, 2]) <= rel_tol * xc[:, 2])
+    visible = inside & hit & (np.abs(z2 - xc[:, 2]) <= rel_tol * xc[:, 2])
     return p, z1, visible
 
 
@@ -290,25 +388,32 @@ def relative_rotation_deg(c2w_a: np.ndarray, c2w_b: np.ndarray) -> float:
     return math.degrees(math.acos(np.clip((np.trace(Rr) - 1) / 2, -1.0, 1.0)))
 
 
-def trajectory(kind: str, n: int, seed: int = 0) -> np.ndarray:
-    """Camera path of ``n`` c2w [n,4,4] (OpenCV axes).  kind: orbit | free | forward."""
+def trajectory(kind: str, n: int, seed: int = 0, spec: dict | None = None, arc_deg: float = 360.0) -> np.ndarray:
+    """Camera path of ``n`` c2w [n,4,4] (OpenCV axes).  kind: orbit | free | forward.
+
+    ``spec`` (a variant's :func:`scene_spec`) sets where the cameras look and how far they stay; ``arc_deg``
+    is the orbit's span (360: a full circle, n frames 360/n degrees apart).
+    """
     if n < 2:
         raise ValueError(f"trajectory needs at least 2 frames, got {n}")
+    spec = spec or scene_spec()
     rng = np.random.default_rng(seed)
+    tgt0, rad0, (h0, h1) = spec["look_at"], spec["orbit_radius"], spec["orbit_height"]
     if kind == "orbit":
-        th = 2 * math.pi * np.arange(n) / n
-        z = 1.7 + 0.6 * np.sin(2 * th + 0.5)
-        eyes = np.stack([3.6 * np.cos(th), 3.6 * np.sin(th), z], 1)
-        return np.stack([look_at(e, LOOK_AT) for e in eyes])
+        th = math.radians(arc_deg) * np.arange(n) / n + 0.7 * seed
+        z = h0 + h1 * np.sin(2 * th + 0.5)
+        eyes = np.stack([rad0 * np.cos(th), rad0 * np.sin(th), z], 1)
+        return np.stack([look_at(e, tgt0) for e in eyes])
     if kind == "free":
         for _attempt in range(200):
             mean_step = float(np.clip(250.0 / max(n - 1, 1), 7.0, 13.0))  # long paths wind around
             steps = rng.uniform(0.45, 1.55, n - 1) * mean_step  # irregular speed (deg of azimuth)
             az = np.radians(np.concatenate([[0.0], np.cumsum(steps)])) + rng.uniform(0, 2 * math.pi)
             u = np.linspace(0, 1, n)
-            rad = 3.4 + _smooth(rng, u, 0.6)
-            z = 1.6 + _smooth(rng, u, 0.7)
-            tgt = LOOK_AT + np.stack([_smooth(rng, u, 0.7), _smooth(rng, u, 0.7), _smooth(rng, u, 0.35)], 1)
+            k = rad0 / 3.6  # the variant's scale
+            rad = k * (3.4 + _smooth(rng, u, 0.6))
+            z = tgt0[2] + k * (1.0 + _smooth(rng, u, 0.7))
+            tgt = tgt0 + k * np.stack([_smooth(rng, u, 0.7), _smooth(rng, u, 0.7), _smooth(rng, u, 0.35)], 1)
             roll = _smooth(rng, u, 14.0)
             eyes = np.stack([rad * np.cos(az), rad * np.sin(az), z], 1)
             poses = np.stack([look_at(e, t, r) for e, t, r in zip(eyes, tgt, roll)])
@@ -320,30 +425,44 @@ def trajectory(kind: str, n: int, seed: int = 0) -> np.ndarray:
         k = np.arange(n)
         ang = 2 * math.pi * k / max(n, 1) * 2.0  # two turns of a spiral
         rr = 0.15 + 0.35 * k / max(n - 1, 1)
-        eyes = np.stack([rr * np.cos(ang), np.full(n, -3.9), 1.2 + 0.6 * rr * np.sin(ang)], 1)
-        eyes += rng.normal(0, 0.02, eyes.shape)
-        return np.stack([look_at(e, LOOK_AT + np.array([0.0, 0.5, 0.0])) for e in eyes])
+        k = rad0 / 3.6
+        eyes = np.stack([k * rr * np.cos(ang), np.full(n, -3.9 * k), tgt0[2] + k * (0.6 + 0.6 * rr * np.sin(ang))], 1)
+        eyes += rng.normal(0, 0.02 * k, eyes.shape)
+        return np.stack([look_at(e, tgt0 + k * np.array([0.0, 0.5, 0.0])) for e in eyes])
     raise ValueError(f"unknown trajectory '{kind}' (use orbit, free or forward)")
 
 
 # ----------------------------------------------------------------------------- writing
 
 
+def lighting(n: int, turning: bool):
+    """Per-frame (light direction [3], exposure gain): fixed, or turning 90 deg and dimming to 65 %."""
+    if not turning:
+        return [(LIGHT, 1.0)] * n
+    out = []
+    for u in np.linspace(0, 1, n):
+        c, s_ = math.cos(math.pi / 2 * u), math.sin(math.pi / 2 * u)
+        L = np.array([c * LIGHT[0] - s_ * LIGHT[1], s_ * LIGHT[0] + c * LIGHT[1], LIGHT[2]])
+        out.append((L / np.linalg.norm(L), 1.0 - 0.35 * u))
+    return out
+
+
 def make_scene(kind: str = "orbit", frames: int = 30, size=(160, 120), seed: int = 0, ss: int = 3,
-               fov_x_deg: float = 60.0):
-    """Render a synthetic sequence in memory.
+               fov_x_deg: float = 60.0, variant: str = "room", arc_deg: float = 360.0):
+    """Render a synthetic sequence in memory (``variant`` from :data:`VARIANTS`).
 
     Returns (images float32 [N,H,W,3], depth float32 [N,H,W], K [3,3], c2w float64 [N,4,4]).
     """
     w, h = size
+    spec = scene_spec(variant, seed)
     K = intrinsics(w, h, fov_x_deg)
-    c2w = trajectory(kind, frames, seed)
-    imgs, deps = zip(*(render(K, P, w, h, ss) for P in c2w))
+    c2w = trajectory(kind, frames, seed, spec, arc_deg)
+    imgs, deps = zip(*(render(K, P, w, h, ss, spec, L, g) for P, (L, g) in zip(c2w, lighting(frames, spec["light"]))))
     return np.stack(imgs), np.stack(deps), K, c2w
 
 
 def write_synthetic(out, kind: str = "orbit", frames: int = 30, size=(160, 120), seed: int = 0,
-                    ss: int = 3) -> Path:
+                    ss: int = 3, variant: str = "room", arc_deg: float = 360.0) -> Path:
     """Render a sequence and write it as a nerfstudio folder (transforms.json, images/, depth/).
 
     Deterministic: the same arguments give byte-identical files.
@@ -355,7 +474,7 @@ def write_synthetic(out, kind: str = "orbit", frames: int = 30, size=(160, 120),
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)
-    imgs, deps, K, c2w = make_scene(kind, frames, size, seed, ss)
+    imgs, deps, K, c2w = make_scene(kind, frames, size, seed, ss, variant=variant, arc_deg=arc_deg)
     names = [f"frame_{i:05d}" for i in range(frames)]
     for name, img, dep in zip(names, imgs, deps):
         u8 = np.round(np.clip(img, 0, 1) * 255).astype(np.uint8)
@@ -364,9 +483,10 @@ def write_synthetic(out, kind: str = "orbit", frames: int = 30, size=(160, 120),
     save_transforms(out / "transforms.json", names, K, c2w, size,
                     file_paths=[f"images/{n}.png" for n in names],
                     depth_paths=[f"depth/{n}.npy" for n in names],
-                    extra={"ctnerf_synth": {"trajectory": kind, "frames": frames, "seed": seed, "ss": ss}})
+                    extra={"ctnerf_synth": {"trajectory": kind, "frames": frames, "seed": seed, "ss": ss,
+                                            "variant": variant, "arc_deg": arc_deg}})
     return out
 
 
 __all__ = ["cast", "render", "true_matches", "intrinsics", "look_at", "trajectory", "make_scene", "write_synthetic",
-           "relative_rotation_deg", "value_noise", "fbm"]
+           "relative_rotation_deg", "value_noise", "fbm", "scene_spec", "VARIANTS", "lighting"]

@@ -213,7 +213,7 @@ def test_missing_frames_skipped_with_one_warning(tmp_path):
 
 def test_plain_folder_needs_fov(tmp_path):
     _write_images(tmp_path / "images", ["a", "b"])
-    with pytest.raises(SceneError, match="pass fov_deg"):
+    with pytest.raises(SceneError, match="--fov-deg"):
         load_scene(tmp_path)
     s = load_scene(tmp_path, fov_deg=60)
     assert s.c2w is None and s.K[0, 0] == pytest.approx(20 / math.tan(math.radians(30)))
@@ -308,3 +308,148 @@ def test_cli_synth_and_info(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "frames   : 3" in out and "depth    : yes" in out
     assert main(["info", str(tmp_path / "nothing")]) == 2
+
+
+# ----------------------------------------------------------------------------- IDR / NeuS and per-frame intrinsics
+
+
+def _K(fx, fy, cx, cy, skew=0.0):
+    return np.array([[fx, skew, cx], [0, fy, cy], [0, 0, 1.0]])
+
+
+def _write_idr(root, names, Ks, c2w, scales, sphere=((0.1, -0.2, 3.0), 1.7)):
+    """An IDR folder written by hand: world_mat_i = s_i * K_i [R_i | t_i] (4x4), scale_mat_i, image/."""
+    _write_images(root / "image", names)
+    arrs = {}
+    for i, (K, P, s) in enumerate(zip(Ks, c2w, scales)):
+        R, C = P[:3, :3].T, P[:3, 3]
+        W = np.eye(4)
+        W[:3, :4] = s * (K @ np.hstack([R, (-R @ C)[:, None]]))
+        arrs[f"world_mat_{i}"] = W
+        S = np.eye(4)
+        S[:3, :3] *= sphere[1]
+        S[:3, 3] = sphere[0]
+        arrs[f"scale_mat_{i}"] = S
+    np.savez(root / "cameras.npz", **arrs)
+
+
+def test_idr_reader_round_trip(tmp_path):
+    """Projection matrices with any scale (negative too) decompose into the written K and pose, per frame."""
+    names = [f"{i:06d}" for i in range(4)]
+    Ks = [_K(50, 52, 19.5, 14.5), _K(61, 60, 20.0, 15.0), _K(45, 45.5, 18.0, 16.0), _K(70, 71, 21.0, 13.0)]
+    c2w = _random_poses(4, seed=3)
+    _write_idr(tmp_path, names, Ks, c2w, scales=[1.0, -2.5, 0.01, 7.0])
+    s = load_scene(tmp_path)
+    assert s.format == "idr" and s.K is None  # frames differ: no shared K
+    assert np.abs(s.c2w - c2w).max() <= 1e-9
+    # IDR casts rays through integer pixel coordinates: the principal point moves by +0.5 here, nothing else
+    shift = np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+    assert np.abs(s.Ks - (np.stack(Ks) + shift)).max() <= 1e-9
+    assert s.meta["bounding_sphere"][1] == pytest.approx(1.7)
+    half = load_scene(tmp_path, width=20)  # resizing scales each frame's K
+    assert np.allclose(half.Ks[:, :2], s.Ks[:, :2] * 0.5)
+
+
+def test_idr_reader_errors(tmp_path):
+    _write_images(tmp_path / "image", ["000000", "000001"])
+    np.savez(tmp_path / "cameras.npz", world_mat_0=np.eye(4))
+    with pytest.raises(SceneError, match="2 images but cameras.npz has 1"):
+        load_scene(tmp_path)
+    np.savez(tmp_path / "cameras.npz", world_mat_0=np.zeros((4, 4)), world_mat_1=np.eye(4))
+    with pytest.raises(SceneError, match="world_mat_0: degenerate"):
+        load_scene(tmp_path)
+
+
+def test_dtu_scan24_epipolar_geometry():
+    """The sample's own cameras explain its images: SIFT matches of the first pair lie on the epipolar lines
+    of the decoded poses and per-frame K (sub-pixel), and every camera looks at the object's sphere."""
+    from ctnerf_lite.ctnerf import sampson_px
+    from ctnerf_lite.matchers import match
+
+    s = load_scene(shared("dtu_scan24"))
+    assert len(s) == 49 and s.size == (384, 384) and s.Ks.shape == (49, 3, 3)
+    assert s.Ks[:, 0, 0].min() > 900 and s.Ks[:, 0, 0].max() < 950
+    q, p, _ = match(s.images[0], s.images[1], "sift")
+    assert len(q) > 100
+    d = sampson_px(*(torch.tensor(a) for a in (q, p, s.c2w[0], s.c2w[1], s.Ks[0], s.Ks[1])))
+    assert float(d.median()) < 0.5, float(d.median())
+    wrong = sampson_px(*(torch.tensor(a) for a in (q, p, s.c2w[0], s.c2w[2], s.Ks[0], s.Ks[2])))
+    assert float(wrong.median()) > 5 * float(d.median())  # the check can fail: another frame's pose does not fit
+    c = np.array(s.meta["bounding_sphere"][0])
+    v = c - s.c2w[:, :3, 3]
+    ang = np.degrees(np.arccos(np.einsum("ij,ij->i", v / np.linalg.norm(v, axis=1, keepdims=True), s.c2w[:, :3, 2])))
+    assert ang.max() < 5
+
+
+def test_transforms_per_frame_intrinsics_round_trip(tmp_path):
+    """nerfstudio per-frame fl_x/fl_y/cx/cy: read per frame, written per frame, read back exactly."""
+    names = [f"f{i}" for i in range(3)]
+    _write_images(tmp_path / "images", names)
+    c2w = _random_poses(3, seed=4)
+    meta = {"w": 40, "h": 30, "frames": []}
+    Ks = [_K(50, 51, 20, 15), _K(55, 56, 19, 16), _K(60, 61, 21, 14)]
+    for n, K, P in zip(names, Ks, c2w):
+        meta["frames"].append({"file_path": f"images/{n}.png", "fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2],
+                               "cy": K[1, 2], "transform_matrix": (P @ np.diag([1, -1, -1, 1])).tolist()})
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    s = load_scene(tmp_path)
+    assert np.abs(s.Ks - np.stack(Ks)).max() <= 1e-12 and np.abs(s.c2w - c2w).max() <= 1e-9
+    save_transforms(tmp_path / "out" / "transforms.json", names, s.Ks, s.c2w, (40, 30),
+                    file_paths=[f"../images/{n}.png" for n in names])
+    back = load_scene(tmp_path / "out")
+    assert np.abs(back.Ks - s.Ks).max() <= 1e-12 and np.abs(back.c2w - c2w).max() <= 1e-9
+
+
+def test_colmap_several_cameras(tmp_path):
+    """A COLMAP text model written by hand with two cameras (PINHOLE and SIMPLE_PINHOLE): each image gets its own."""
+    _write_images(tmp_path / "images", ["a", "b"])
+    d = tmp_path / "sparse" / "0"
+    d.mkdir(parents=True)
+    (d / "cameras.txt").write_text("# c\n1 PINHOLE 40 30 50 51 20 15\n2 SIMPLE_PINHOLE 40 30 44 19.5 14.5\n")
+    # identity rotation, t = (0, 0, 1), and a 90 deg turn about z: qw = qz = sqrt(1/2)
+    h = math.sqrt(0.5)
+    (d / "images.txt").write_text(f"# i\n1 1 0 0 0 0 0 1 1 a.png\n\n2 {h} 0 0 {h} 1 0 0 2 b.png\n\n")
+    s = load_scene(tmp_path)
+    assert np.allclose(s.Ks[0], _K(50, 51, 20, 15)) and np.allclose(s.Ks[1], _K(44, 44, 19.5, 14.5))
+    assert np.allclose(s.c2w[0][:3, 3], [0, 0, -1])
+    assert np.allclose(s.c2w[1][:3, :3], [[0, 1, 0], [-1, 0, 0], [0, 0, 1]], atol=1e-12)  # R^T of the z-turn
+    save_colmap_text(tmp_path / "w", s.names, s.Ks, s.c2w, (40, 30))
+    assert len((tmp_path / "w" / "cameras.txt").read_text().splitlines()) == 3  # header + 2 cameras
+
+
+def test_invalid_intrinsics_are_refused(tmp_path):
+    _write_images(tmp_path / "images", ["a", "b"])
+    meta = {"fl_x": 0, "fl_y": 50, "cx": 20, "cy": 15, "frames": [{"file_path": "images/a.png"},
+                                                                   {"file_path": "images/b.png"}]}
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(SceneError, match="invalid intrinsics"):
+        load_scene(tmp_path)
+    meta["fl_x"] = "abc"
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(SceneError, match="not numbers"):
+        load_scene(tmp_path)
+    (tmp_path / "transforms.json").write_text("[]")
+    with pytest.raises(SceneError, match="JSON object"):
+        load_scene(tmp_path)
+
+
+@pytest.mark.parametrize("variant", ["weak", "repetitive", "distant", "table", "dark", "light"])
+def test_synthetic_variants_render_consistent_views(variant):
+    """Every variant is a real multi-view scene: exact matches warp one view into the next (photo-consistency),
+    and each differs from the default room."""
+    from data_tools.synth import scene_spec, true_matches
+
+    imgs, deps, K, c2w = make_scene("orbit", 30, (64, 48), seed=3, ss=1, variant=variant)
+    base, _, _, _ = make_scene("orbit", 30, (64, 48), seed=3, ss=1)
+    assert np.abs(imgs[[0, 1, -1]] - base[[0, 1, -1]]).mean() > 0.02
+    u, v = np.meshgrid(np.arange(64) + 0.5, np.arange(48) + 0.5)
+    q = np.stack([u.ravel(), v.ravel()], 1)
+    p, z, vis = true_matches(q, K, c2w[0], c2w[1], spec=scene_spec(variant, 3))
+    ij = np.floor(p[vis]).astype(int)
+    ok = (ij[:, 0] < 64) & (ij[:, 1] < 48)
+    a = imgs[0].reshape(-1, 3)[vis][ok]
+    b = imgs[1][ij[ok, 1], ij[ok, 0]]
+    assert vis.mean() > (0.15 if variant == "dark" else 0.5)
+    assert np.median(np.abs(a - b)) < (0.06 if variant == "light" else 0.03)
+    if variant == "dark":
+        assert (deps == 0).mean() > 0.3 and np.abs(imgs[deps == 0]).max() == 0  # background: black, no depth

@@ -44,7 +44,7 @@ def test_split_frames():
 
 def test_smoke_recovers_12_frames(orbit96):
     imgs, _, K, c2w = orbit96
-    cfg = get_config("smoke")
+    cfg = get_config("smoke", test_every=8)  # the paper's protocol: frame 7 held out
     res = run(imgs[:12], K, cfg, _matcher(imgs, cfg), progress=False)
     assert res.c2w.shape == (12, 4, 4) and np.isfinite(res.c2w).all()
     err = pose_errors(res.c2w, c2w[:12])
@@ -237,3 +237,19 @@ def test_paper_schedule_flag_sets_every_lever_and_explicit_flags_win():
     cfg = config_from_args(build_parser().parse_args(["run", "D", "--out", "O", "--paper-schedule", "--edges", "loop",
                                                       "--set", "epipolar_weight=1.5"]))
     assert cfg.edges == "loop" and cfg.epipolar_weight == 1.5 and cfg.track_init == "previous"
+
+
+def test_per_frame_intrinsics_recover_poses():
+    """Frames with different focal lengths (a zooming camera): run() takes K [N,3,3] and recovers the poses; the
+    same images with one shared K (the wrong one for half the frames) do measurably worse."""
+    from data_tools.synth import intrinsics, render, trajectory
+
+    n, W, H = 8, 96, 72
+    c2w = trajectory("orbit", 30, seed=0)[:n]
+    Ks = np.stack([intrinsics(W, H, 60.0 if i % 2 == 0 else 50.0) for i in range(n)])
+    imgs = np.stack([render(Ks[i], c2w[i], W, H, ss=2)[0] for i in range(n)])
+    cfg = get_config("smoke", test_every=0)
+    good = pose_errors(run(imgs, Ks, cfg, _matcher(imgs, cfg), progress=False).c2w, c2w)
+    bad = pose_errors(run(imgs, Ks[0], cfg, _matcher(imgs, cfg), progress=False).c2w, c2w)
+    assert good["rot_mean"] <= 1.0 and good["trans_rel"] <= 0.02, (good["rot_mean"], good["trans_rel"])
+    assert bad["rot_mean"] > 2 * good["rot_mean"], (bad["rot_mean"], good["rot_mean"])

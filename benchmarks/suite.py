@@ -1,0 +1,331 @@
+"""The development suite: every shared scene + harder synthetic variants, COLMAP beside each.
+
+    python benchmarks/suite.py                      # lite preset, every case (tens of minutes on 2 cores)
+    python benchmarks/suite.py --quick              # smoke preset, first 10 frames, small images (<= 10 min)
+    python benchmarks/suite.py --only dtu_scan24 --only synth_weak
+    python benchmarks/suite.py --scaling            # wall time / peak RSS vs frames and vs resolution
+    python benchmarks/suite.py --list               # the cases and their commands
+
+Each case runs ``ctnerf-lite run`` as a subprocess (its own wall time and peak RSS, measured by wait4) and,
+when pycolmap is installed (``pip install -e '.[bench]'``), COLMAP on the same images at the same resolution
+with the same intrinsics.  Prints one markdown table (worst case beside the mean) and writes ``suite.csv``
+and ``suite.json`` in ``--out``.  Results of a case are reused when its command is unchanged (``--fresh``
+reruns).  A default is chosen on this table, never on one scene.
+
+Add a case: append a ``Case`` to ``CASES`` (a shared folder with its reading options, or a synthetic
+sequence: trajectory, variant, frames, size, seed) -- nothing else changes.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+SHARED = Path(os.environ.get("CTNERF_SHARED_DATA", ROOT.parent / "shared" / "data"))
+
+
+@dataclass
+class Case:
+    """One sequence of the suite."""
+
+    name: str
+    """Row name."""
+    what: str
+    """What makes it hard, in a few words."""
+    shared: str | None = None
+    """Folder under ../shared/data (real data); None for a synthetic case."""
+    trajectory: str = "orbit"
+    """Synthetic: orbit | free | forward."""
+    variant: str = "room"
+    """Synthetic: data_tools.synth.VARIANTS."""
+    frames: int = 30
+    """Synthetic: number of frames."""
+    size: tuple = (160, 120)
+    """Synthetic: (width, height)."""
+    seed: int = 1
+    """Synthetic: seed (textures, path); never 0, the scene the project was first tuned on."""
+    run_args: list = field(default_factory=list)
+    """Extra ``ctnerf-lite run`` arguments (resolution, protocol)."""
+
+
+CASES = [
+    Case("lego_orbit", "object on white, 14 deg steps, rising", shared="lego_orbit"),
+    Case("templeRing", "real, dark background, 24 deg FOV", shared="middlebury_templeRing",
+         run_args=["--width", "320"]),
+    Case("llff_fern", "real, forward-facing, foliage", shared="llff_fern", run_args=["--width", "400"]),
+    Case("dtu_scan24", "real, rows over a sphere, per-frame K", shared="dtu_scan24"),
+    Case("synth_orbit", "room orbit, 12 deg steps", seed=1),
+    Case("synth_free", "handheld path, roll, 3-20 deg", trajectory="free", seed=2),
+    Case("synth_weak", "weak texture, plain surfaces", variant="weak", seed=3),
+    Case("synth_repetitive", "tiles and bricks", variant="repetitive", seed=4),
+    Case("synth_distant", "walls 12x farther, free path", trajectory="free", variant="distant", seed=5),
+    Case("synth_table", "small objects on a table", variant="table", seed=6),
+    Case("synth_dark", "object-centric on black", variant="dark", seed=7),
+    Case("synth_light", "light turns, exposure falls", trajectory="free", variant="light", seed=8),
+    Case("synth_steps24", "24 deg steps (15 frames)", frames=15, seed=9),
+    Case("synth_96x72", "low resolution 96x72", size=(96, 72), seed=10),
+    Case("synth_320x240", "320x240, free path", trajectory="free", size=(320, 240), seed=11),
+    Case("synth_protocol", "paper protocol: every 8th held out", seed=12, run_args=["--test-every", "8"]),
+]
+
+
+def quick_case(c: Case) -> Case:
+    """The --quick version: the first 10 frames; real images at 160 px wide, synthetic ones at most 128 wide."""
+    q = Case(**{**asdict(c), "run_args": list(c.run_args)})
+    if c.shared:
+        args = q.run_args
+        if "--width" in args:
+            k = args.index("--width")
+            args = args[:k] + args[k + 2:]
+        q.run_args = args + ["--width", "160"]
+    elif c.size[0] > 128:
+        q.size = (128, 96)
+    q.run_args += ["--max-frames", "10"]
+    return q
+
+
+def data_path(c: Case, out: Path) -> Path | None:
+    """The case's data folder, generating a synthetic one on first use (cached under out/data)."""
+    if c.shared:
+        p = SHARED / c.shared
+        return p if p.is_dir() else None
+    p = out / "data" / f"{c.trajectory}_{c.variant}_{c.frames}_{c.size[0]}x{c.size[1]}_s{c.seed}"
+    if not (p / "transforms.json").is_file():
+        from data_tools.synth import write_synthetic
+
+        write_synthetic(p, c.trajectory, c.frames, c.size, c.seed, variant=c.variant)
+    return p
+
+
+def _opt(args: list, name: str):
+    return args[args.index(name) + 1] if name in args else None
+
+
+def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads: int) -> dict:
+    data = data_path(c, out)
+    row = {"case": c.name, "what": c.what, "preset": preset}
+    if data is None:
+        return {**row, "status": f"skipped: {SHARED / str(c.shared)} is absent"}
+    run_dir = out / "runs" / preset / c.name
+    cmd = [sys.executable, "-m", "ctnerf_lite.cli", "run", str(data), "--out", str(run_dir), "--preset", preset,
+           *c.run_args]
+    row["command"] = " ".join(["ctnerf-lite"] + cmd[3:])
+    done = run_dir / "suite_row.json"
+    if done.is_file() and not fresh:
+        old = json.loads(done.read_text())
+        if old.get("command") == row["command"] and (old.get("colmap_registered") is not None or not colmap):
+            return old
+    if run_dir.exists():
+        import shutil
+
+        shutil.rmtree(run_dir)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONUNBUFFERED": "1"}
+    t0 = time.perf_counter()
+    log = out / "logs"
+    log.mkdir(parents=True, exist_ok=True)
+    with open(log / f"{preset}_{c.name}.log", "w") as f:
+        p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+        _, status, ru = os.wait4(p.pid, 0)
+    row["wall_s"] = round(time.perf_counter() - t0, 1)
+    row["peak_rss_mb"] = round(ru.ru_maxrss / 1024)
+    row["exit"] = os.waitstatus_to_exitcode(status)
+    m = run_dir / "metrics.json"
+    if m.is_file():
+        met = json.loads(m.read_text())
+        row.update(frames=met.get("frames"), registered=met.get("registered", met.get("frames")),
+                   rot_mean=met.get("rot_mean_deg"), rot_median=met.get("rot_median_deg"),
+                   trans_rel=met.get("trans_rel"), rot_max=met.get("rot_max_deg"))
+        row["status"] = "ok" if row["exit"] == 0 else f"exit {row['exit']}"
+    else:
+        tail = (log / f"{preset}_{c.name}.log").read_text().strip().splitlines()[-1:]
+        row["status"] = f"failed (exit {row['exit']}): {tail[0][:120] if tail else ''}"
+    from data_tools import load_scene
+
+    scene = load_scene(data)
+    if _opt(c.run_args, "--max-frames"):
+        scene = scene.subset(slice(0, int(_opt(c.run_args, "--max-frames"))))
+    w = _opt(c.run_args, "--width")
+    scene = scene.resized(width=int(w)) if w else scene
+    row["size"] = f"{scene.size[0]}x{scene.size[1]}"
+    row["frames"] = len(scene)
+    if colmap:
+        from colmap_baseline import errors, run_colmap
+
+        try:
+            r = run_colmap(scene, threads=threads)
+            e = errors(r["c2w"], scene.c2w)
+            row.update(colmap_registered=r["registered"], colmap_rot_mean=e["rot_mean"],
+                       colmap_rot_median=e["rot_median"], colmap_trans_rel=e["trans_rel"], colmap_s=r["seconds"])
+            est = _estimated(run_dir)
+            if est is not None and r["registered"] >= 3:
+                both = np.flatnonzero(np.isfinite(r["c2w"][:, 0, 0]))
+                row["rot_mean_on_colmap_frames"] = errors(est, scene.c2w, both)["rot_mean"]
+        except Exception as ex:  # COLMAP failing is a result too
+            row.update(colmap_registered=0, colmap_error=str(ex)[:200])
+    done.parent.mkdir(parents=True, exist_ok=True)
+    done.write_text(json.dumps(row, indent=1))
+    return row
+
+
+def _estimated(run_dir: Path):
+    """The run's poses (OpenCV c2w, NaN for frames it did not register) from its transforms.json."""
+    t = run_dir / "transforms.json"
+    if not t.is_file():
+        return None
+    from data_tools.scene import gl_to_cv
+
+    meta = json.loads(t.read_text())
+    n = meta.get("ctnerf", {}).get("frames_in", len(meta["frames"]))
+    c2w = np.full((n, 4, 4), np.nan)
+    order = meta.get("ctnerf", {}).get("frame_index", list(range(len(meta["frames"]))))
+    for k, fr in zip(order, meta["frames"]):
+        c2w[k] = gl_to_cv(np.array(fr["transform_matrix"]))
+    return c2w
+
+
+def _f(v, fmt="{:.2f}"):
+    return "—" if v is None else fmt.format(v)
+
+
+def table(rows: list) -> str:
+    head = ("| case | what | frames | size | registered | rot. mean / median (°) | centre err. | wall | peak RSS "
+            "| COLMAP registered | COLMAP rot. mean / median (°) | COLMAP centre err. | ours on COLMAP's frames (°) |")
+    lines = [head, "|" + "---|" * 13]
+    for r in rows:
+        if "rot_mean" not in r and "registered" not in r:
+            lines.append(f"| {r['case']} | {r['what']} | | | {r.get('status')} | | | | | | | | |")
+            continue
+        reg = f"{r.get('registered')}/{r.get('frames')}"
+        if r.get("status") != "ok":
+            reg += f" ({r.get('status')})"
+        lines.append(
+            f"| {r['case']} | {r['what']} | {r.get('frames')} | {r.get('size')} | {reg} | "
+            f"{_f(r.get('rot_mean'))} / {_f(r.get('rot_median'))} | {_f(r.get('trans_rel'), '{:.2%}')} | "
+            f"{_f(r.get('wall_s'), '{:.0f} s')} | {_f(r.get('peak_rss_mb'), '{:.0f} MB')} | "
+            f"{'—' if r.get('colmap_registered') is None else str(r['colmap_registered']) + '/' + str(r['frames'])} | "
+            f"{_f(r.get('colmap_rot_mean'))} / {_f(r.get('colmap_rot_median'))} | "
+            f"{_f(r.get('colmap_trans_rel'), '{:.2%}')} | {_f(r.get('rot_mean_on_colmap_frames'))} |")
+    ok = [r for r in rows if r.get("rot_mean") is not None]
+    if ok:
+        rm = np.array([r["rot_mean"] for r in ok])
+        worst = ok[int(rm.argmax())]
+        lines.append(f"\n**{len(ok)} cases: mean of the mean rotation errors {rm.mean():.2f}°, "
+                     f"median {np.median(rm):.2f}°, "
+                     f"worst {rm.max():.2f}° ({worst['case']}); {sum(r <= 1.0 for r in rm)} of {len(ok)} at ≤ 1°.**")
+        cm = [r for r in ok if r.get("colmap_rot_mean") is not None]
+        if cm:
+            c = np.array([r["colmap_rot_mean"] for r in cm])
+            lines.append(f"COLMAP: {len(cm)} cases reconstructed, mean {c.mean():.2f}°, worst {c.max():.2f}°; "
+                         f"registered {sum(r['colmap_registered'] for r in cm)} of "
+                         f"{sum(r['frames'] for r in cm)} frames.")
+    return "\n".join(lines)
+
+
+SCALING = [("frames", n, (160, 120)) for n in (30, 60, 120)] + [("size", 30, s) for s in ((96, 72), (160, 120),
+                                                                                             (240, 180), (320, 240))]
+
+
+def scaling(preset: str, out: Path, fresh: bool, threads: int) -> str:
+    """Wall time, peak RSS and time per stage vs frames (30, 60, 120) and vs resolution (96x72 .. 320x240)."""
+    rows = []
+    for kind, n, size in SCALING:
+        c = Case(f"scale_{n}_{size[0]}", f"{kind}", trajectory="free", frames=n, size=size, seed=21)
+        r = run_case(c, preset, out, fresh, False, threads)
+        run_dir = out / "runs" / preset / c.name
+        log = [json.loads(ln) for ln in (run_dir / "log.jsonl").read_text().splitlines()] \
+            if (run_dir / "log.jsonl").is_file() else []
+        per_frame = {}
+        for e in log:
+            if e["stage"] in ("track", "window", "global"):
+                per_frame[e["frame"]] = per_frame.get(e["frame"], 0.0) + e["seconds"]
+        st = {s: sum(e["seconds"] for e in log if e["stage"] == s)
+              for s in ("init", "track", "window", "global", "post")}
+        fr = sorted(per_frame)
+        first, last = fr[:10], fr[-10:]
+        r.update(stage_s=st, frame_s_first10=np.mean([per_frame[k] for k in first]) if first else None,
+                 frame_s_last10=np.mean([per_frame[k] for k in last]) if last else None)
+        rows.append((kind, n, size, r))
+    lines = ["| vary | frames | size | wall | peak RSS | init / track / window / global / post (s) | "
+             "s per added frame: "
+             "first 10 / last 10 | rot. mean (°) |", "|---|---|---|---|---|---|---|---|"]
+    for kind, n, size, r in rows:
+        st = r.get("stage_s", {})
+        lines.append(f"| {kind} | {n} | {size[0]}x{size[1]} | {_f(r.get('wall_s'), '{:.0f} s')} | "
+                     f"{_f(r.get('peak_rss_mb'), '{:.0f} MB')} | "
+                     + " / ".join(f"{st.get(s, 0):.0f}" for s in ("init", "track", "window", "global", "post"))
+                     + f" | {_f(r.get('frame_s_first10'))} / {_f(r.get('frame_s_last10'))} | {_f(r.get('rot_mean'))} |")
+    (out / f"scaling_{preset}.json").write_text(json.dumps([r for *_, r in rows], indent=1, default=str))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="the development suite (see the module docstring)")
+    ap.add_argument("--preset", default=None, help="ctnerf-lite preset (default lite; smoke with --quick)")
+    ap.add_argument("--only", action="append", help="run only this case (repeatable)")
+    ap.add_argument("--quick", action="store_true", help="smoke preset, first 10 frames, small images: <= 10 min")
+    ap.add_argument("--jobs", type=int, default=None,
+                    help="cases in parallel, each with cores / jobs threads (default 1; 2 with --quick)")
+    ap.add_argument("--out", default=str(ROOT / "runs" / "suite"))
+    ap.add_argument("--fresh", action="store_true", help="rerun cases whose results exist")
+    ap.add_argument("--no-colmap", action="store_true", help="skip the COLMAP column")
+    ap.add_argument("--scaling", action="store_true", help="the scaling table instead of the cases")
+    ap.add_argument("--list", action="store_true", help="list the cases and exit")
+    a = ap.parse_args(argv)
+    preset = a.preset or ("smoke" if a.quick else "lite")
+    out = Path(a.out) / ("quick" if a.quick else "full")
+    a.jobs = a.jobs or (2 if a.quick else 1)
+    threads = max(1, (os.cpu_count() or 2) // a.jobs)
+    if a.scaling:
+        print(scaling(preset, out, a.fresh, threads))
+        return 0
+    cases = [quick_case(c) if a.quick else c for c in CASES]
+    if a.only:
+        unknown = set(a.only) - {c.name for c in cases}
+        if unknown:
+            print(f"unknown case(s): {', '.join(sorted(unknown))}; see --list", file=sys.stderr)
+            return 2
+        cases = [c for c in cases if c.name in a.only]
+    if a.list:
+        for c in cases:
+            print(f"{c.name:18s} {c.what:40s} run_args={c.run_args}")
+        return 0
+    sys.path.insert(0, str(Path(__file__).parent))
+    from colmap_baseline import available
+
+    colmap = not a.no_colmap and available()
+    if not a.no_colmap and not colmap:
+        print("note: pycolmap is not installed, so there is no COLMAP column (pip install -e '.[bench]')",
+              file=sys.stderr)
+    for c in cases:  # generate synthetic data up front (serially: it is numpy-bound)
+        data_path(c, out)
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(max(1, a.jobs)) as ex:
+        rows = list(ex.map(lambda c: run_case(c, preset, out, a.fresh, colmap, threads), cases))
+    md = table(rows)
+    machine = (f"{os.cpu_count()} CPU cores, preset {preset}, {time.strftime('%Y-%m-%d')}, "
+               f"suite wall {time.perf_counter() - t0:.0f} s")
+    print(f"{md}\n\n({machine})")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"suite_{preset}.json").write_text(json.dumps(rows, indent=1, default=str))
+    keys = sorted({k for r in rows for k in r})
+    with open(out / f"suite_{preset}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, keys)
+        w.writeheader()
+        w.writerows(rows)
+    (out / f"suite_{preset}.md").write_text(md + f"\n\n({machine})\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

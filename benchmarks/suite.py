@@ -112,20 +112,23 @@ def _opt(args: list, name: str):
     return args[args.index(name) + 1] if name in args else None
 
 
-def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads: int) -> dict:
+def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads: int,
+             run_missing: bool = True, extra: list = (), tag: str = "") -> dict:
     data = data_path(c, out)
     row = {"case": c.name, "what": c.what, "preset": preset}
     if data is None:
         return {**row, "status": f"skipped: {SHARED / str(c.shared)} is absent"}
-    run_dir = out / "runs" / preset / c.name
+    run_dir = out / "runs" / (preset + (f"-{tag}" if tag else "")) / c.name
     cmd = [sys.executable, "-m", "ctnerf_lite.cli", "run", str(data), "--out", str(run_dir), "--preset", preset,
-           *c.run_args]
+           *c.run_args, *extra]
     row["command"] = " ".join(["ctnerf-lite"] + cmd[3:])
     done = run_dir / "suite_row.json"
     if done.is_file() and not fresh:
         old = json.loads(done.read_text())
         if old.get("command") == row["command"] and (old.get("colmap_registered") is not None or not colmap):
             return old
+    if not run_missing:
+        return {**row, "status": "not run yet"}
     if run_dir.exists():
         import shutil
 
@@ -178,6 +181,37 @@ def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads
     return row
 
 
+def rescore(c: Case, row: dict, preset: str, out: Path, tag: str = "") -> dict:
+    """Judge a finished run again with the package's current registration check (its checkpoint holds the poses
+    and the verified matches), and recompute the errors over the frames that pass.  The poses are not touched."""
+    import torch
+    from colmap_baseline import errors
+
+    from ctnerf_lite.config import get_config
+    from ctnerf_lite.ctnerf import compose_update, quality_from_state
+    from data_tools import load_scene
+
+    run_dir = out / "runs" / (preset + (f"-{tag}" if tag else "")) / c.name
+    ck = run_dir / "checkpoint.pt"
+    if not ck.is_file() or row.get("rot_mean") is None:
+        return row
+    state = torch.load(ck, map_location="cpu", weights_only=False)
+    scene = load_scene(data_path(c, out))
+    if _opt(c.run_args, "--max-frames"):
+        scene = scene.subset(slice(0, int(_opt(c.run_args, "--max-frames"))))
+    w = _opt(c.run_args, "--width")
+    scene = scene.resized(width=int(w)) if w else scene
+    cfg = get_config(preset)
+    q = quality_from_state(state, scene.Ks, cfg.quality_max_sampson_px, cfg.quality_min_matches)
+    reg = [r["frame"] for r in q if r["registered"]]
+    c2w = compose_update(state["poses"]["base"], state["poses"]["xi"]).detach().double().numpy()
+    e_all, e_reg = errors(c2w, scene.c2w), errors(c2w, scene.c2w, reg)
+    row = dict(row, registered=len(reg), rot_mean_all=e_all["rot_mean"], rescored=True,
+               unregistered=[r["frame"] for r in q if not r["registered"]])
+    row.update(rot_mean=e_reg["rot_mean"], rot_median=e_reg["rot_median"], trans_rel=e_reg["trans_rel"])
+    return row
+
+
 def _estimated(run_dir: Path):
     """The run's poses (OpenCV c2w, NaN for frames it did not register) from its transforms.json."""
     t = run_dir / "transforms.json"
@@ -207,6 +241,8 @@ def table(rows: list) -> str:
             lines.append(f"| {r['case']} | {r['what']} | | | {r.get('status')} | | | | | | | | |")
             continue
         reg = f"{r.get('registered')}/{r.get('frames')}"
+        if r.get("rot_mean_all") is not None and r.get("registered") != r.get("frames"):
+            reg += f" (all: {r['rot_mean_all']:.1f}°)"
         if r.get("status") != "ok":
             reg += f" ({r.get('status')})"
         lines.append(
@@ -217,6 +253,9 @@ def table(rows: list) -> str:
             f"{_f(r.get('colmap_rot_mean'))} / {_f(r.get('colmap_rot_median'))} | "
             f"{_f(r.get('colmap_trans_rel'), '{:.2%}')} | {_f(r.get('rot_mean_on_colmap_frames'))} |")
     ok = [r for r in rows if r.get("rot_mean") is not None]
+    failed = [r["case"] for r in rows if r.get("frames") and r.get("rot_mean") is None and "registered" in r]
+    if failed:
+        lines.append(f"\n**Failed (fewer than 3 frames registered): {', '.join(failed)}.**")
     if ok:
         rm = np.array([r["rot_mean"] for r in ok])
         worst = ok[int(rm.argmax())]
@@ -281,6 +320,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-colmap", action="store_true", help="skip the COLMAP column")
     ap.add_argument("--scaling", action="store_true", help="the scaling table instead of the cases")
     ap.add_argument("--list", action="store_true", help="list the cases and exit")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="config override passed to every run (compare a lever on the whole suite)")
+    ap.add_argument("--tag", default="", help="name of this variant's run folder and tables (with --set)")
+    ap.add_argument("--rescore", action="store_true",
+                    help="judge finished runs again with the current registration check (no rerun)")
     a = ap.parse_args(argv)
     preset = a.preset or ("smoke" if a.quick else "lite")
     out = Path(a.out) / ("quick" if a.quick else "full")
@@ -311,19 +355,25 @@ def main(argv=None) -> int:
         data_path(c, out)
     t0 = time.perf_counter()
     with ThreadPoolExecutor(max(1, a.jobs)) as ex:
-        rows = list(ex.map(lambda c: run_case(c, preset, out, a.fresh, colmap, threads), cases))
+        extra = [f"--set={kv}" for kv in a.set]
+        rows = list(ex.map(lambda c: run_case(c, preset, out, a.fresh, colmap, threads, not a.rescore, extra, a.tag),
+                           cases))
+    if a.rescore:
+        rows = [rescore(c, r, preset, out, a.tag) for c, r in zip(cases, rows)]
     md = table(rows)
-    machine = (f"{os.cpu_count()} CPU cores, preset {preset}, {time.strftime('%Y-%m-%d')}, "
+    machine = (f"{os.cpu_count()} CPU cores, preset {preset}{' ' + ' '.join(a.set) if a.set else ''}, "
+               f"{time.strftime('%Y-%m-%d')}, "
                f"suite wall {time.perf_counter() - t0:.0f} s")
     print(f"{md}\n\n({machine})")
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"suite_{preset}.json").write_text(json.dumps(rows, indent=1, default=str))
+    name = preset + (f"-{a.tag}" if a.tag else "")
+    (out / f"suite_{name}.json").write_text(json.dumps(rows, indent=1, default=str))
     keys = sorted({k for r in rows for k in r})
-    with open(out / f"suite_{preset}.csv", "w", newline="") as f:
+    with open(out / f"suite_{name}.csv", "w", newline="") as f:
         w = csv.DictWriter(f, keys)
         w.writeheader()
         w.writerows(rows)
-    (out / f"suite_{preset}.md").write_text(md + f"\n\n({machine})\n")
+    (out / f"suite_{name}.md").write_text(md + f"\n\n({machine})\n")
     return 0
 
 

@@ -91,38 +91,67 @@ def write_log(path: Path, log: list):
     path.write_text("".join(json.dumps(e) + "\n" for e in log))
 
 
-def write_outputs(out: Path, scene, res, cfg, metrics=None):
-    """transforms.json (every frame), log.jsonl, config.json, metrics.json."""
+def registration_report(scene, res) -> dict:
+    """report.json: which frames were registered, and for the others why (frame_quality's records)."""
+    per = [{"name": scene.names[r["frame"]], **r} for r in res.quality]
+    bad = [r for r in per if not r["registered"]]
+    return {"frames": len(scene), "registered": len(per) - len(bad),
+            "unregistered": [{"name": r["name"], "frame": r["frame"], "reason": r["reason"]} for r in bad],
+            "thresholds": {"min_matches": res.cfg.quality_min_matches,
+                           "max_sampson_px": res.cfg.quality_max_sampson_px},
+            "per_frame": per}
+
+
+def write_outputs(out: Path, scene, res, cfg, metrics=None, report=None):
+    """transforms.json (the registered frames only), report.json, log.jsonl, config.json, metrics.json."""
     import json
 
     from data_tools import save_transforms
 
-    save_transforms(out / "transforms.json", scene.names, scene.Ks, res.c2w, scene.size, file_paths=scene.file_paths,
+    keep = res.registered if report is not None else list(range(len(scene)))
+    save_transforms(out / "transforms.json", [scene.names[i] for i in keep], scene.Ks[keep], res.c2w[keep],
+                    scene.size, file_paths=[scene.file_paths[i] for i in keep],
                     extra={"ctnerf": {"units": "median depth of the first frames = 1", "train": res.train,
-                                      "test": res.test, "method": cfg.method, "preset": cfg.preset}})
+                                      "test": res.test, "method": cfg.method, "preset": cfg.preset,
+                                      "frames_in": len(scene), "frame_index": keep,
+                                      "unregistered": [scene.names[i] for i in range(len(scene)) if i not in keep]}})
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     write_log(out / "log.jsonl", res.log)
+    if report is not None:
+        (out / "report.json").write_text(json.dumps(report, indent=2))
     if metrics is not None:
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
 
 
 def evaluate_poses(res, gt_c2w) -> dict:
-    """Pose errors of every frame (Sim(3)-aligned on the training frames' centres)."""
+    """Pose errors against ground truth, Sim(3)-aligned on the registered training frames' centres.
+
+    The headline errors are over the registered frames (as COLMAP's are over its registered images);
+    ``rot_mean_all_deg`` includes the frames that failed the quality check.
+    """
     import numpy as np
 
     from ctnerf_lite.ctnerf import align_sim3, pose_errors
 
-    sim = align_sim3(res.c2w[res.train], gt_c2w[res.train])
+    reg = res.registered
+    tr = [i for i in res.train if i in reg]
+    if len(tr) < 3:  # too few registered frames to align on: align on all, the numbers say how bad it is
+        tr = list(res.train)
+    sim = align_sim3(res.c2w[tr], gt_c2w[tr])
     err = pose_errors(res.c2w, gt_c2w, align=sim)
-    tr = np.array(res.train)
-    te = np.array(res.test, dtype=int)
-    return {"frames": len(res.c2w), "registered": int(np.isfinite(res.c2w.reshape(len(res.c2w), -1)).all(1).sum()),
-            "rot_mean_deg": err["rot_mean"], "rot_median_deg": float(np.median(err["rot_deg"])),
-            "trans_mean": err["trans_mean"],
-            "trans_rel": err["trans_rel"], "extent": err["extent"],
+    C = gt_c2w[:, :3, 3]
+    extent = float(np.linalg.norm(C.max(0) - C.min(0)))
+    idx = np.array(reg if reg else range(len(res.c2w)), int)
+    te = np.array([i for i in res.test if i in reg], dtype=int)
+    return {"frames": len(res.c2w), "registered": len(reg),
+            "rot_mean_deg": float(err["rot_deg"][idx].mean()),
+            "rot_median_deg": float(np.median(err["rot_deg"][idx])),
+            "rot_mean_all_deg": err["rot_mean"],
+            "trans_mean": float(err["trans"][idx].mean()),
+            "trans_rel": float(err["trans"][idx].mean() / max(extent, 1e-12)), "extent": extent,
             "rot_mean_train_deg": float(err["rot_deg"][tr].mean()),
             "rot_mean_test_deg": float(err["rot_deg"][te].mean()) if len(te) else None,
-            "rot_max_deg": float(err["rot_deg"].max()),
+            "rot_max_deg": float(err["rot_deg"][idx].max()),
             "rot_deg": [round(float(v), 4) for v in err["rot_deg"]],
             "trans": [round(float(v), 5) for v in err["trans"]]}
 
@@ -189,14 +218,26 @@ def cmd_run(a) -> int:
         return 130
     secs = time.perf_counter() - t0
     metrics = {"seconds": round(secs, 1)}
+    report = registration_report(scene, res)
     if scene.c2w is not None:
         metrics.update(evaluate_poses(res, scene.c2w))
-    write_outputs(out, scene, res, cfg, metrics)
-    msg = f"done in {secs:.0f} s: {len(res.c2w)} poses -> {out / 'transforms.json'}"
+    write_outputs(out, scene, res, cfg, metrics, report)
+    n, k = len(scene), report["registered"]
+    msg = f"done in {secs:.0f} s: {k} of {n} frames registered -> {out / 'transforms.json'}"
     if scene.c2w is not None:
-        msg += (f"\nvs ground truth (Sim(3)-aligned): mean rotation error {metrics['rot_mean_deg']:.2f} deg, "
-                f"mean centre error {100 * metrics['trans_rel']:.2f} % of the trajectory extent")
+        msg += (f"\nvs ground truth (Sim(3)-aligned, registered frames): mean rotation error "
+                f"{metrics['rot_mean_deg']:.2f} deg, mean centre error {100 * metrics['trans_rel']:.2f} % of the "
+                f"trajectory extent")
     print(msg)
+    if report["unregistered"]:
+        names = ", ".join(f"{u['name']} ({u['reason']})" for u in report["unregistered"][:5])
+        more = f" and {len(report['unregistered']) - 5} more" if len(report["unregistered"]) > 5 else ""
+        print(f"warning: {n - k} of {n} frames could not be registered and are left out of transforms.json: "
+              f"{names}{more}; see {out / 'report.json'}", file=sys.stderr)
+    if k < max(cfg.n_init + 1, (n + 1) // 2):
+        print(f"ctnerf-lite: error: {out}: the reconstruction failed: only {k} of {n} frames passed the "
+              f"registration check (report.json lists why)", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -121,6 +121,11 @@ class Config:
     the essential-matrix rotation, whichever has the lower epipolar error)."""
     init_rot: str = "essential"
     """Rotations of the first frames: 'fixed' (identity, the paper) or 'essential' (from the essential matrix)."""
+    quality_min_matches: int = 50
+    """A frame counts as registered only with at least this many verified matches to other posed frames."""
+    quality_max_sampson_px: float = 0.5
+    """... and when the median epipolar (Sampson) error of those matches under the final poses is below this (px).
+    Frames that fail are left out of transforms.json and listed in report.json with the reason."""
     test_every: int = 0
     """Hold out every n-th frame (frames 7, 15, 23, ... for 8: the paper's protocol) as test views; 0 = none (every
     frame trains and is posed by the incremental chain: the default, what a pose tool is for)."""

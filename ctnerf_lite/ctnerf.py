@@ -626,6 +626,12 @@ class Result:
     far: float
     cfg: object
     edges: list  # (i, j, n_matches) used by the reprojection loss
+    quality: list  # per frame: matches, epipolar residuals, registered (bool), reason (see frame_quality)
+
+    @property
+    def registered(self) -> list:
+        """Indices of the frames whose registration passed the quality check."""
+        return [r["frame"] for r in self.quality if r["registered"]]
 
 
 def split_frames(n: int, test_every: int):
@@ -748,6 +754,62 @@ def object_bounds(X: np.ndarray, max_radius: float, ratio: float = 2.0):
     r = float(min(max_radius, 3.0 * (hi - lo).max() / 2))
     dist = float(np.linalg.norm(c))
     return c, r, max(0.05, dist - 1.5 * r), dist + 2 * r
+
+
+def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_px: float = 2.0,
+                  min_matches: int = 20) -> list:
+    """Per-frame registration record from the final poses and the verified matches (depth-free, so it does not
+    trust the field).
+
+    c2w [N,4,4] and Ks [N,3,3] tensors, pairs {(i, j): (q, p, conf)}, edges [(i, j)] used for frame i,
+    frames: the frame indices to judge.  A frame is *registered* when it has at least ``min_matches`` verified
+    matches to other posed frames and the median Sampson distance of those matches to the estimated epipolar
+    geometry is below ``max_sampson_px``; otherwise the record says why.  -> [{"frame", "matches", "edges",
+    "sampson_px_median", "sampson_px_p90", "registered", "reason"}].
+    """
+    out = []
+    for i in frames:
+        ds, n, nb = [], 0, []
+        for a, b in edges:
+            if i not in (a, b):
+                continue
+            key = (min(a, b), max(a, b))
+            if key not in pairs or len(pairs[key][0]) == 0:
+                continue
+            q, p, _ = pairs[key]
+            n += len(q)
+            nb.append(b if a == i else a)
+            with torch.no_grad():
+                ds.append(sampson_px(q, p, c2w[key[0]], c2w[key[1]], Ks[key[0]], Ks[key[1]]))
+        rec = {"frame": int(i), "matches": int(n), "edges": sorted(set(int(k) for k in nb))}
+        if ds:
+            d = torch.cat(ds)
+            rec["sampson_px_median"] = round(float(d.median()), 3)
+            rec["sampson_px_p90"] = round(float(d.quantile(0.9)), 3)
+        if n < min_matches:
+            rec.update(registered=False, reason=f"only {n} verified matches to other frames (< {min_matches})")
+        elif not torch.isfinite(c2w[i]).all():
+            rec.update(registered=False, reason="no finite pose")
+        elif rec["sampson_px_median"] > max_sampson_px:
+            rec.update(registered=False, reason=f"pose inconsistent with its matches: median epipolar error "
+                                                f"{rec['sampson_px_median']:.2f} px (> {max_sampson_px})")
+        else:
+            rec.update(registered=True, reason="")
+        out.append(rec)
+    return out
+
+
+def quality_from_state(state: dict, Ks, max_sampson_px: float = 2.0, min_matches: int = 20) -> list:
+    """:func:`frame_quality` of a checkpoint (``Optimiser.state_dict()``): judge a finished or stopped run again.
+
+    Ks [N,3,3] (numpy or tensor).  Every processed frame (training and held-out) is judged.
+    """
+    P = state["poses"]
+    c2w = compose_update(P["base"], P["xi"]).detach()
+    Ks = torch.as_tensor(np.asarray(Ks), dtype=c2w.dtype)
+    edges = [tuple(e) for e in state["edges"]] + [tuple(e) for e in state.get("test_edges", [])]
+    frames = sorted(set(state["active"]) | {b for _, b in state.get("test_edges", [])})
+    return frame_quality(c2w, Ks, state["pairs"], edges, frames, max_sampson_px, min_matches)
 
 
 class Optimiser:
@@ -1162,10 +1224,21 @@ class Optimiser:
         self.gen.set_state(s["gen"])
         torch.set_rng_state(s["torch_rng"])
 
+    def quality(self) -> list:
+        """Per-frame registration records of every processed frame (:func:`frame_quality`)."""
+        frames = sorted(set(self.active) | {b for _, b in self.test_edges})
+        edges = self.edges + self.test_edges
+        if not self.edges:  # a photometric-only baseline (barf) matched nothing: judge it on consecutive pairs
+            edges = [(a, b) for a, b in zip(frames[:-1], frames[1:])]
+            for a, b in edges:
+                self.pair(a, b)
+        return frame_quality(self.poses().detach(), self.Ks, self.pairs, edges, frames,
+                             self.cfg.quality_max_sampson_px, self.cfg.quality_min_matches)
+
     def result(self) -> Result:
         return Result(self.poses().detach().cpu().double().numpy(), self.field, self.log, list(self.train),
                       list(self.test), self.box, self.near, self.far, self.cfg,
-                      [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges])
+                      [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], self.quality())
 
 
 def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint_fn=None, callback=None,

@@ -20,8 +20,8 @@ def save_transforms(path, names, K, c2w, size, *, file_paths=None, depth_paths=N
     c2w = np.asarray(c2w, np.float64)
     if len(c2w) != len(names):
         raise ValueError(f"{path}: {len(names)} names but {len(c2w)} poses")
-    Ks = _per_frame(K, len(names))
-    shared = bool(np.allclose(Ks, Ks[0], rtol=1e-12, atol=1e-12))
+    Ks = _per_frame(K, len(names)) if len(names) else np.zeros((0, 3, 3))
+    shared = bool(len(Ks)) and bool(np.allclose(Ks, Ks[0], rtol=1e-12, atol=1e-12))
     file_paths = file_paths or [f"images/{n}.png" for n in names]
     w, h = size
 

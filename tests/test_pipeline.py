@@ -149,7 +149,10 @@ def test_cli_run_contract(tmp_path, capsys):
     data = write_synthetic(tmp_path / "data", "orbit", 10, (64, 48))
     out = tmp_path / "out"
     args = ["run", str(data), "--out", str(out), "--preset", "smoke", "--max-frames", "9"]
-    args += [f"--set={k}={v}" for k, v in TINY.items()]
+    # a 64x48 toy run has too few matches to pass the registration check (tested on its own below); the
+    # contract here is the files, so the check is switched off
+    args += [f"--set={k}={v}" for k, v in TINY.items()] + ["--set=quality_min_matches=0",
+                                                           "--set=quality_max_sampson_px=1e9"]
     assert main(args) == 0
     for f in ("transforms.json", "checkpoint.pt", "log.jsonl", "config.json", "metrics.json"):
         assert (out / f).is_file(), f
@@ -253,3 +256,55 @@ def test_per_frame_intrinsics_recover_poses():
     bad = pose_errors(run(imgs, Ks[0], cfg, _matcher(imgs, cfg), progress=False).c2w, c2w)
     assert good["rot_mean"] <= 1.0 and good["trans_rel"] <= 0.02, (good["rot_mean"], good["trans_rel"])
     assert bad["rot_mean"] > 2 * good["rot_mean"], (bad["rot_mean"], good["rot_mean"])
+
+
+def test_unregistrable_frame_is_reported_and_left_out(orbit96, tmp_path, capsys):
+    """A frame of another scene in the middle of a sequence: no verified matches, so report.json names it with the
+    reason, transforms.json leaves it out, stderr says so; the other frames are registered and still accurate."""
+    from ctnerf_lite.cli import main
+    from data_tools.synth import make_scene as mk
+
+    imgs, _, K, c2w = orbit96
+    images = imgs[:8].copy()
+    images[5] = mk("orbit", 30, (96, 72), seed=4, ss=1, variant="repetitive")[0][17]  # an unrelated image
+    cfg = get_config("smoke", test_every=0)
+    res = run(images, K, cfg, _matcher(images, cfg), progress=False)
+    q = {r["frame"]: r for r in res.quality}
+    assert not q[5]["registered"] and "verified matches" in q[5]["reason"], q[5]
+    assert res.registered == [0, 1, 2, 3, 4, 6, 7], [(r["frame"], r["reason"]) for r in res.quality]
+    keep = res.registered
+    err = pose_errors(res.c2w[keep], c2w[keep])
+    assert err["rot_mean"] <= 2.0, err["rot_mean"]
+    # through the CLI: the frame is named on stderr and in report.json, and absent from transforms.json
+    data = tmp_path / "data"
+    write_synthetic(data, "orbit", 8, (96, 72), arc_deg=96.0)  # the first 8 frames of the 30-frame orbit
+    import cv2
+
+    cv2.imwrite(str(data / "images" / "frame_00005.png"), np.round(images[5][..., ::-1] * 255).astype(np.uint8))
+    out = tmp_path / "out"
+    assert main(["run", str(data), "--out", str(out), "--preset", "smoke"]) == 0
+    err_txt = capsys.readouterr().err
+    assert "1 of 8 frames could not be registered" in err_txt and "frame_00005" in err_txt
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["registered"] == 7 and rep["unregistered"][0]["name"] == "frame_00005"
+    tj = json.loads((out / "transforms.json").read_text())
+    assert len(tj["frames"]) == 7 and all("frame_00005" not in f["file_path"] for f in tj["frames"])
+    assert tj["ctnerf"]["unregistered"] == ["frame_00005"]
+
+
+def test_failed_reconstruction_exits_non_zero(tmp_path, capsys):
+    """Most frames unregistrable (black): the run says the reconstruction failed and exits 1."""
+    from ctnerf_lite.cli import main
+
+    data = write_synthetic(tmp_path / "data", "orbit", 8, (64, 48))
+    import cv2
+
+    for k in range(3, 8):
+        cv2.imwrite(str(data / "images" / f"frame_{k:05d}.png"), np.zeros((48, 64, 3), np.uint8))
+    args = ["run", str(data), "--out", str(tmp_path / "out"), "--preset", "smoke"]
+    assert main(args + [f"--set={k}={v}" for k, v in TINY.items()]) == 1
+    err = capsys.readouterr().err
+    assert "ctnerf-lite: error:" in err and "the reconstruction failed: only" in err and "of 8 frames" in err
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    bad = {u["frame"]: u["reason"] for u in rep["unregistered"]}
+    assert set(range(3, 8)) <= set(bad) and all("verified matches" in bad[k] for k in range(3, 8))

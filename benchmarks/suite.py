@@ -150,6 +150,8 @@ def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads
                    rot_mean=met.get("rot_mean_deg"), rot_median=met.get("rot_median_deg"),
                    trans_rel=met.get("trans_rel"), rot_max=met.get("rot_max_deg"))
         row["status"] = "ok" if row["exit"] == 0 else f"exit {row['exit']}"
+        if (row["registered"] or 0) < 3:  # a failed reconstruction has no error to report, only its failure
+            row.update(rot_mean_all=row["rot_mean"], rot_mean=None, rot_median=None, trans_rel=None)
     else:
         tail = (log / f"{preset}_{c.name}.log").read_text().strip().splitlines()[-1:]
         row["status"] = f"failed (exit {row['exit']}): {tail[0][:120] if tail else ''}"

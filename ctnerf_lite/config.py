@@ -69,6 +69,27 @@ class Config:
     """Cap on |p' - p| per match in pixels (0 = the paper's plain L1)."""
     epipolar_weight: float = 3.0
     """Beyond the paper: weight of a Sampson epipolar term on the same matches (depth-free; 0 = off, the paper)."""
+    tracks: bool = False
+    """Beyond the paper: chain the matches into multi-view tracks and triangulate them after every frame (for the
+    sparse BA and depth-supervision terms below, and a PnP start from triangulated points in track_init='best')."""
+    ba_weight: float = 0.0
+    """Beyond the paper: weight of the sparse bundle-adjustment loss (Huber of the reprojection error of multi-view
+    tracks' triangulated points, in px; points optimised with the poses; 0 = off, the paper)."""
+    ba_huber_px: float = 1.0
+    """Huber threshold of the sparse BA residual, in pixels."""
+    ba_obs: int = 512
+    """Track observations drawn per iteration for the sparse BA loss."""
+    lr_points: float = 1e-3
+    """Learning rate of the tracks' 3D points (Adam; run units, the first median depth is 1)."""
+    ds_weight: float = 0.0
+    """Beyond the paper: weight of depth supervision of the field by the tracks' points (relative depth error at
+    track pixels, DS-NeRF style; 0 = off)."""
+    ds_rays: int = 128
+    """Rays per iteration for the depth supervision."""
+    track_max_px: float = 3.0
+    """Observations reprojecting worse than this (px) are dropped when a track is triangulated."""
+    track_min_angle_deg: float = 1.0
+    """Tracks whose rays span less than this angle are not triangulated (no depth from them)."""
     match_upsample_below: int = 480
     """Match at 2x (or more) when the image is narrower than this many pixels."""
     # --- the incremental schedule ------------------------------------------------------------
@@ -172,9 +193,10 @@ PRESETS: dict[str, Config] = {
 
 
 PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", epipolar_weight=0.0,
-                      reproj_weight=1.0, bounds="fixed")
+                      reproj_weight=1.0, bounds="fixed", tracks=False, ba_weight=0.0, ds_weight=0.0)
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
-edges only, tracking from P_{i-1}, the first rotations held at identity, no epipolar term, the configured bounds.
+edges only, tracking from P_{i-1}, the first rotations held at identity, no epipolar term, the configured bounds,
+no tracks / sparse BA / depth supervision.
 Field-side additions (tri-plane field, distortion loss, matching upsampled below 480 px) stay as the preset has
 them."""
 

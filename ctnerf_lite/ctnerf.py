@@ -6,7 +6,8 @@
                     tri-plane field, inverse-depth sampling, volume rendering of rgb, z-depth
                     and opacity, the photometric loss                      (notebook 02)
     3 reprojection  sparse correspondence selection (N_m, t_m, N_s) and the reprojection
-                    loss of eq. 9                                          (notebook 03)
+                    loss of eq. 9; beyond the paper, multi-view tracks, triangulation and a
+                    sparse bundle-adjustment loss                          (notebook 03)
     4 optimisation  init, tracking, window BA, global BA, post             (notebooks 04, 05)
     5 evaluation    image metrics                                          (notebook 06)
 
@@ -581,6 +582,150 @@ def epipolar_error(q: torch.Tensor, p: torch.Tensor, conf: torch.Tensor, c2w1: t
     return (conf * e).mean()
 
 
+# ---------------------------------------------------------------------------------------------
+# 3b  Beyond the paper: multi-view tracks and sparse bundle adjustment (the lesson of SfM)
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Tracks:
+    """Feature tracks chained from pairwise matches: observation o is pixel ``uv[o]`` of frame ``frame[o]`` and
+    belongs to track ``track[o]`` (0 .. n-1).  Each track sees a frame at most once."""
+
+    frame: torch.Tensor  # [O] long
+    uv: torch.Tensor  # [O, 2] pixels (+0.5 centres)
+    track: torch.Tensor  # [O] long
+    n: int  # number of tracks
+
+
+def build_tracks(pairs: dict, edges: list, min_len: int = 2) -> Tracks:
+    """Chain the verified matches of ``edges`` into tracks (connected components of the match graph).
+
+    An observation is a (frame, pixel) pair: a keypoint matched in several pairs has the same coordinates in
+    each (features are computed once per image), so it joins them.  A component that holds two different
+    pixels of one frame is a conflict (matches that disagree) and is dropped whole.  pairs {(i, j): (q, p, c)}
+    with i < j, edges [(i, j)].  -> Tracks with at least ``min_len`` observations each.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    rows, links = [], []
+    for a, b in edges:
+        key = (min(a, b), max(a, b))
+        if key not in pairs or len(pairs[key][0]) == 0:
+            continue
+        q, p, _ = pairs[key]
+        m = len(q)
+        for f, x in ((key[0], q), (key[1], p)):
+            rows.append(np.concatenate([np.full((m, 1), f), np.round(x.numpy().astype(np.float64) * 64)], 1))
+        links.append(m)
+    empty = Tracks(torch.zeros(0, dtype=torch.long), torch.zeros(0, 2), torch.zeros(0, dtype=torch.long), 0)
+    if not rows:
+        return empty
+    allobs = np.concatenate(rows).astype(np.int64)  # [2M, 3]: frame, 64*u, 64*v (pairs' q then p, per edge)
+    uniq, inv = np.unique(allobs, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    src, dst, off = [], [], 0
+    for m in links:
+        src.append(inv[off:off + m])
+        dst.append(inv[off + m:off + 2 * m])
+        off += 2 * m
+    src, dst = np.concatenate(src), np.concatenate(dst)
+    g = coo_matrix((np.ones(len(src)), (src, dst)), shape=(len(uniq), len(uniq)))
+    _, label = connected_components(g, directed=False)
+    frames = uniq[:, 0]
+    n_obs = np.bincount(label)
+    n_frames = np.bincount(np.unique(np.stack([label, frames], 1), axis=0)[:, 0], minlength=len(n_obs))
+    good = (n_obs == n_frames) & (n_obs >= min_len)  # no frame twice; long enough
+    keep = good[label]
+    new_id = np.cumsum(good) - 1
+    return Tracks(torch.as_tensor(frames[keep], dtype=torch.long),
+                  torch.as_tensor(uniq[keep, 1:] / 64.0, dtype=torch.float32),
+                  torch.as_tensor(new_id[label[keep]], dtype=torch.long), int(good.sum()))
+
+
+def triangulate_tracks(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, max_px: float = 3.0,
+                       min_angle_deg: float = 1.0):
+    """Triangulate every track from its observations in the posed ``frames`` (float64, vectorised over tracks).
+
+    First from the track's best-conditioned pair (the two rays furthest apart), then, with the observations that
+    reproject within ``max_px`` of that point, the point nearest to all their rays (least squares: sum of
+    (I - d d^T)).  A track is valid with >= 2 inliers in front of their cameras, spanning >= ``min_angle_deg``;
+    an outlier in the best pair makes the track invalid rather than wrong.  c2w [N,4,4], Ks [N,3,3].
+    -> X [n,3] (float32), valid [n] bool.
+    """
+    n = tracks.n
+    X = torch.zeros(n, 3, dtype=torch.float64)
+    if n == 0:
+        return X.float(), torch.zeros(0, dtype=torch.bool)
+    c2w, Ks = c2w.detach().double(), Ks.double()
+    use = torch.isin(tracks.frame, torch.as_tensor(list(frames), dtype=torch.long))
+    f, uv, t = tracks.frame, tracks.uv.double(), tracks.track
+    o, d = pixel_rays(uv, c2w[f], Ks[f])
+    d = d / d.norm(dim=-1, keepdim=True)
+    eye = torch.eye(3, dtype=torch.float64)
+
+    def solve(mask):  # the point nearest (least squares) to the rays of the observations in mask, per track
+        P = (eye - d[:, :, None] * d[:, None, :]) * mask[:, None, None]  # [O,3,3]
+        A = torch.zeros(n, 3, 3, dtype=torch.float64).index_add_(0, t, P)
+        b = torch.zeros(n, 3, dtype=torch.float64).index_add_(0, t, (P @ o[..., None])[..., 0])
+        ok = torch.linalg.det(A) > 1e-12
+        Xs = torch.zeros(n, 3, dtype=torch.float64)
+        Xs[ok] = torch.linalg.solve(A[ok], b[ok])
+        uv_hat, z = project(Xs[t], c2w[f], Ks[f])
+        err = torch.where(z > 0, (uv_hat - uv).norm(dim=-1), torch.full_like(z, float("inf")))
+        return Xs, ok, err
+
+    # 1) each track's best-conditioned pair: the two posed observations whose rays are furthest apart
+    order = torch.argsort(t, stable=True)  # observations grouped by track
+    ts, ds_, us = t[order], d[order], use[order]
+    A_, B_ = [], []
+    for k in range(1, int(torch.bincount(t).max())):
+        a = torch.arange(len(ts) - k)
+        a = a[(ts[a] == ts[a + k]) & us[a] & us[a + k]]
+        A_.append(a)
+        B_.append(a + k)
+    pa = torch.cat(A_) if A_ else torch.zeros(0, dtype=torch.long)
+    pb = torch.cat(B_) if B_ else torch.zeros(0, dtype=torch.long)
+    wide = (ds_[pa] * ds_[pb]).sum(-1)  # cosine: smaller = wider
+    srt = torch.argsort(ts[pa].double() * 4.0 + (wide + 1.0), stable=True)  # by track, widest first
+    first = torch.ones(len(srt), dtype=torch.bool)
+    first[1:] = ts[pa[srt]][1:] != ts[pa[srt]][:-1]
+    pa, pb = order[pa[srt][first]], order[pb[srt][first]]
+    pair = torch.zeros_like(use)
+    pair[pa], pair[pb] = True, True
+    _, ok, err = solve(pair)
+    # 2) the track's observations that agree with that pair's point, then the point from all of them
+    use = use & (err < max_px)
+    X, ok, err = solve(use)
+    use = use & (err < max_px)
+    cnt = torch.zeros(n, dtype=torch.long).index_add_(0, t, use.long())
+    # triangulation angle: between the mean inlier ray direction and each inlier ray, the largest (x2 ~ spread)
+    dm = torch.zeros(n, 3, dtype=torch.float64).index_add_(0, t, d * use[:, None])
+    dm = dm / dm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    cosang = torch.where(use, (d * dm[t]).sum(-1), torch.ones_like(err))
+    spread = torch.full((n,), 1.0, dtype=torch.float64).scatter_reduce(0, t, cosang, "amin")
+    angle = 2 * torch.rad2deg(torch.acos(spread.clamp(-1, 1)))
+    valid = ok & (cnt >= 2) & (angle >= min_angle_deg) & torch.isfinite(X).all(-1)
+    return X.float(), valid
+
+
+def huber(r: torch.Tensor, delta: float) -> torch.Tensor:
+    """Huber's robust cost of residual norms r (pixels): r^2 / 2 below delta, delta (r - delta / 2) above."""
+    return torch.where(r < delta, 0.5 * r**2, delta * (r - 0.5 * delta))
+
+
+def sparse_ba_loss(X: torch.Tensor, tracks: Tracks, obs: torch.Tensor, c2w: torch.Tensor, Ks: torch.Tensor,
+                   delta: float = 1.0) -> torch.Tensor:
+    """Classical bundle adjustment as one more loss: mean Huber of |pi(X_t, P_f, K_f) - x_o| over observations
+    ``obs`` [S] (indices into ``tracks``).  X [n,3] points, c2w [S,4,4] and Ks [S,3,3] the observing frames'.
+    Gradients reach the points and the poses; no depth from the field is involved."""
+    uv_hat, z = project(X[tracks.track[obs]], c2w, Ks)
+    r = (uv_hat - tracks.uv[obs]).norm(dim=-1)
+    r = torch.where(z > 1e-6, r, torch.zeros_like(r))  # a point behind a camera gives no gradient
+    return huber(r, delta).mean()
+
+
 # =============================================================================================
 # 4  Optimisation: init, tracking, window BA, global BA, post
 # =============================================================================================
@@ -846,6 +991,9 @@ class Optimiser:
         self.test_edges: list = []  # edges from held-out frames to training frames (test-time posing only)
         self.init_info: dict = {}  # frame -> how its pose was started
         self.step_callback = None  # step_callback(stage, frame, iteration, photo, reproj, optimiser) per iteration
+        self.tracks: Tracks | None = None  # multi-view tracks of the posed frames (sparse BA), rebuilt per frame
+        self.points: nn.Parameter | None = None  # [tracks.n, 3] their 3D points, optimised with the poses
+        self.points_opt = None
         self.active: list = []  # training frames added so far
         self.done_frames = 0  # how many frames of the sequence have been processed
         self.log: list = []
@@ -925,7 +1073,48 @@ class Optimiser:
                 loss = loss + cfg.reproj_weight * l_rp
                 if cfg.epipolar_weight > 0:
                     loss = loss + cfg.epipolar_weight * epipolar_error(q, p, cc, P1, P2, K1, cfg.reproj_cap, K2)
+        if reproj and not photometric_only:
+            loss = loss + self.sparse_terms(fs, alpha)
         return loss, float(l_photo.detach()), float(l_rp.detach())
+
+    def sparse_terms(self, frames: set, alpha) -> torch.Tensor:
+        """Beyond the paper: sparse BA over track observations in ``frames`` (points and poses; depth-free) and
+        DS-NeRF-style depth supervision of the field by the triangulated points (points held fixed there)."""
+        cfg, T = self.cfg, self.tracks
+        if T is None or T.n == 0 or (cfg.ba_weight <= 0 and cfg.ds_weight <= 0):
+            return torch.zeros(())
+        idx = torch.nonzero(torch.isin(T.frame, torch.as_tensor(sorted(frames), dtype=torch.long)))[:, 0]
+        if len(idx) == 0:
+            return torch.zeros(())
+        sel = idx[torch.randint(0, len(idx), (cfg.ba_obs,), generator=self.gen)]
+        f = T.frame[sel]
+        P, K = self.poses(f), self.Ks[f]
+        loss = torch.zeros(())
+        if cfg.ba_weight > 0:
+            loss = loss + cfg.ba_weight * sparse_ba_loss(self.points, T, sel, P, K, cfg.ba_huber_px)
+        if cfg.ds_weight > 0:
+            k = min(cfg.ds_rays, len(sel))
+            o, d = pixel_rays(T.uv[sel[:k]], P[:k], K[:k])
+            z = render_rays(self.field, o, d, self.box, self.near, self.far, cfg.n_samples, alpha, True,
+                            generator=self.gen)["depth"]
+            _, zp = project(self.points[T.track[sel[:k]]].detach(), P[:k], K[:k])
+            ok = zp > 1e-3
+            loss = loss + cfg.ds_weight * ((z - zp).abs() / zp.clamp_min(1e-3))[ok].mean() if ok.any() else loss
+        return loss
+
+    def update_tracks(self, posed: list):
+        """Rebuild the tracks from every training edge and triangulate them from the ``posed`` frames (as
+        incremental SfM re-triangulates after each registration); the points restart from the current poses."""
+        if not self.cfg.tracks:
+            return
+        T = build_tracks(self.pairs, self.edges)
+        X, valid = triangulate_tracks(T, self.poses().detach(), self.Ks, posed, self.cfg.track_max_px,
+                                      self.cfg.track_min_angle_deg)
+        keep = valid[T.track] if T.n else torch.zeros(0, dtype=torch.bool)
+        new_id = torch.cumsum(valid.long(), 0) - 1
+        self.tracks = Tracks(T.frame[keep], T.uv[keep], new_id[T.track[keep]] if T.n else T.track, int(valid.sum()))
+        self.points = nn.Parameter(X[valid].to(self.dev))
+        self.points_opt = torch.optim.Adam([self.points], self.cfg.lr_points)
 
     def _optimise(self, name: str, frame: int, iters: int, pose_frames: list, loss_frames: list, train_field: bool,
                   lr_pose: float, fix_rot=(), photo_frames=None, alpha=None, lr_decay=None, alpha_ramp=None,
@@ -959,12 +1148,16 @@ class Optimiser:
                 self.field_opt.zero_grad(set_to_none=True)
             if pose_opt:
                 pose_opt.zero_grad(set_to_none=True)
+            if self.points is not None:
+                self.points.grad = None
             loss.backward()
             if pose_opt:
                 self.poses.xi.grad.mul_(mask)
                 pose_opt.step()
             if train_field:
                 self.field_opt.step()
+                if self.points_opt is not None and self.points.grad is not None:
+                    self.points_opt.step()  # the points move where the field does (not in tracking)
             if self.step_callback:
                 self.step_callback(name, frame, it, lp, lr, self)
         for p in self.field.parameters():
@@ -974,6 +1167,8 @@ class Optimiser:
                  "seconds": round(time.perf_counter() - t0, 3)}
         if name in ("track", "track_test") and frame in self.init_info:
             entry["init"] = self.init_info[frame]
+        if self.tracks is not None:
+            entry["tracks"] = self.tracks.n
         if name == "init":
             entry["bounds"] = self.init_info.get("bounds", f"fixed: box radius {self.box.radius:.2f}, "
                                                            f"near {self.near:.2f}, far {self.far:.2f}")
@@ -1038,6 +1233,7 @@ class Optimiser:
             prev = c2w
         for k in init[1:]:
             self.add_edges(k)
+        self.update_tracks(init)
         self.done_frames = init[-1] + 1
         self._optimise("init", init[-1], cfg.beta_init, init, init, True, cfg.lr_pose, fix_rot=init,
                        alpha=self.alpha_incremental())
@@ -1089,6 +1285,14 @@ class Optimiser:
                     c2w = np.eye(4)
                     c2w[:3, :3], c2w[:3, 3] = R, cr[0]
                     cands["essential"] = (torch.tensor(c2w, dtype=torch.float32), f"{cr[1]}/{len(X)} inliers")
+        T = self.tracks
+        if self.cfg.track_init == "best" and T is not None and T.n and edges is None and i not in self.active:
+            o = torch.nonzero(T.frame == i)[:, 0]
+            if len(o) >= 6:  # classical registration: PnP on the tracks' triangulated points (no rendered depth)
+                Xt = self.points.detach()[T.track[o]].double().cpu().numpy()
+                rt = pnp_init(Xt, T.uv[o].double().numpy(), self.Ks_np[i])
+                if rt is not None and rotation_error_deg(rt[0][:3, :3], start[:3, :3].numpy()) <= 45:
+                    cands["tracks"] = (torch.tensor(rt[0], dtype=torch.float32), f"{rt[1]}/{len(o)} inliers")
         if not cands:
             return start
         if len(cands) == 1:
@@ -1132,6 +1336,7 @@ class Optimiser:
             self.done_frames = i + 1
             return
         self.add_edges(i)
+        self.update_tracks(self.active)  # points of the frames posed so far: a 2D-3D start for frame i
         self.poses.set(i, self.initial_pose(i))
         self.active.append(i)
         if self.callback:
@@ -1139,6 +1344,7 @@ class Optimiser:
                            "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}, self)
         if cfg.use_tracking:
             self.track_frame(i)
+        self.update_tracks(self.active)  # frame i's new tracks join once its pose is tracked
         if cfg.use_window and cfg.method != "cf-nerf":
             self.window_ba(i)
         if cfg.use_global:
@@ -1178,6 +1384,7 @@ class Optimiser:
     def post_optimise(self):
         """Post optimisation: all training frames; lrs decay exponentially; coarse-to-fine alpha ramps up (BARF)."""
         cfg = self.cfg
+        self.update_tracks(self.active)
         ramp, decay = self.post_schedules(self.alpha_incremental())
         self._optimise("post", self.N - 1, cfg.beta_post, self.active, self.active, True, cfg.lr_pose_post[0],
                        lr_decay=decay, alpha_ramp=ramp)

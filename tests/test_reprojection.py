@@ -120,3 +120,102 @@ def test_epipolar_error_without_baseline_is_zero_and_finite():
     loss = epipolar_error(q, p, conf, c2w1.expand(M, 4, 4), compose_update(c2w1, xi).expand(M, 4, 4), K)
     loss.backward()
     assert float(loss) == 0.0 and torch.isfinite(xi.grad).all()
+
+
+# ----------------------------------------------------------------------------- tracks and sparse BA
+
+
+def _pair(q, p):
+    return tuple(torch.tensor(np.asarray(a, np.float32)) for a in (q, p, np.ones(len(q))))
+
+
+def test_build_tracks_merges_pairs_and_drops_conflicts():
+    from ctnerf_lite.ctnerf import build_tracks
+
+    a = [[10.5, 20.5], [11.5, 21.5], [12.5, 22.5]]  # one point seen in frames 0, 1, 2
+    b = [[30.5, 40.5], [31.5, 41.5], [32.5, 42.5]]  # another, but (0, 2) matches it to a different pixel of 2
+    c = [[50.5, 60.5], [51.5, 61.5]]  # seen in frames 0 and 1 only
+    pairs = {(0, 1): _pair([a[0], b[0], c[0]], [a[1], b[1], c[1]]), (1, 2): _pair([a[1], b[1]], [a[2], b[2]]),
+             (0, 2): _pair([a[0], b[0]], [a[2], [70.5, 80.5]])}
+    T = build_tracks(pairs, [(0, 1), (1, 2), (0, 2)])
+    assert T.n == 2  # a (length 3) and c (length 2); b is dropped: two pixels of frame 2 in one track
+    tracks = {}
+    for f, uv, t in zip(T.frame.tolist(), T.uv.tolist(), T.track.tolist()):
+        tracks.setdefault(t, {})[f] = uv
+    assert sorted(map(len, tracks.values())) == [2, 3]
+    long = next(v for v in tracks.values() if len(v) == 3)
+    assert [long[k] for k in (0, 1, 2)] == a
+    assert build_tracks(pairs, [(0, 1)]).n == 3  # with one edge only, every match is its own track
+
+
+def _scene(n_cams=4, n_pts=200, seed=0):
+    from ctnerf_lite.ctnerf import project, se3_exp
+
+    rng = np.random.default_rng(seed)
+    K = torch.tensor([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]], dtype=torch.float64)
+    X = torch.tensor(np.concatenate([rng.uniform(-1, 1, (n_pts, 2)), rng.uniform(3, 5, (n_pts, 1))], 1))
+    xi = torch.tensor(np.concatenate([rng.normal(0, 0.4, (n_cams, 3)), rng.normal(0, 0.05, (n_cams, 3))], 1))
+    xi[0] = 0
+    c2w = se3_exp(xi)
+    f = torch.arange(n_cams).repeat_interleave(n_pts)
+    t = torch.arange(n_pts).repeat(n_cams)
+    uv, _ = project(X[t], c2w[f], K)
+    return K, X, c2w, f, t, uv
+
+
+def test_triangulation_recovers_points_and_rejects_outliers_and_narrow_rays():
+    from ctnerf_lite.ctnerf import Tracks, triangulate_tracks
+
+    K, X, c2w, f, t, uv = _scene()
+    uv = uv.clone()
+    uv[5] += 25.0  # one wrong observation of point 5 in frame 0
+    T = Tracks(f, uv.float(), t, len(X))
+    Ks = K.expand(4, 3, 3)
+    Xh, valid = triangulate_tracks(T, c2w, Ks, [0, 1, 2, 3])
+    assert valid.sum() >= 199 and valid[torch.arange(200) != 5].all()  # only the track with the outlier may go
+    assert (Xh.double() - X).norm(dim=-1)[valid].max() < 1e-4  # and no point is corrupted by it
+    same = c2w.clone()
+    same[:, :3, 3] = 0  # cameras sharing one centre: no triangulation angle, no depth
+    _, valid = triangulate_tracks(T, same, Ks, [0, 1, 2, 3])
+    assert not valid.any()
+    _, valid = triangulate_tracks(T, c2w, Ks, [2])  # a point seen in one posed frame is not triangulated
+    assert not valid.any()
+
+
+def test_sparse_ba_recovers_known_poses_and_points_from_noisy_starts():
+    from ctnerf_lite.ctnerf import Tracks, compose_update, rotation_error_deg, sparse_ba_loss
+
+    K, X, c2w, f, t, uv = _scene(seed=1)
+    rng = np.random.default_rng(2)
+    T = Tracks(f, uv.float(), t, len(X))
+    xi = torch.zeros(4, 6, dtype=torch.float64)
+    start = compose_update(c2w, torch.tensor(rng.normal(0, 0.02, (4, 6))))  # ~1 deg, ~2 cm off
+    start[0] = c2w[0]
+    pts = (X + torch.tensor(rng.normal(0, 0.05, X.shape))).requires_grad_(True)
+    xi.requires_grad_(True)
+    mask = torch.ones(4, 6, dtype=torch.float64)
+    mask[0] = 0  # gauge: frame 0 fixed
+    Ks = K.expand(len(f), 3, 3)
+    obs = torch.arange(len(f))
+    opt = torch.optim.LBFGS([xi, pts], lr=1, max_iter=400, line_search_fn="strong_wolfe", tolerance_grad=1e-12,
+                            tolerance_change=1e-15)
+
+    def closure():
+        opt.zero_grad()
+        loss = sparse_ba_loss(pts, T, obs, compose_update(start, xi * mask)[f], Ks)
+        loss.backward()
+        return loss
+
+    before = float(sparse_ba_loss(pts, T, obs, start[f], Ks))
+    for _ in range(3):
+        opt.step(closure)
+    loss = closure()
+    P = compose_update(start, xi * mask).detach().numpy()
+    gt = c2w.numpy()
+    # frame 0 is fixed, so rotations have no gauge left; centres only a scale about frame 0's
+    rot = rotation_error_deg(P[:, :3, :3], gt[:, :3, :3])
+    s = (P[1:, :3, 3] * gt[1:, :3, 3]).sum() / (P[1:, :3, 3] ** 2).sum()
+    assert rotation_error_deg(start.numpy()[:, :3, :3], gt[:, :3, :3]).max() > 0.5  # the start is off
+    assert float(loss) < 1e-7 * before
+    assert rot.max() < 1e-3  # measured 2e-4 deg
+    assert np.abs(s * P[:, :3, 3] - gt[:, :3, 3]).max() < 2e-5  # measured 4e-6

@@ -6,6 +6,14 @@ import sys
 from pathlib import Path
 
 
+class UsageError(Exception):
+    """Bad input from the user (exit 2): the message names the option or file and the problem."""
+
+
+class RunFailed(Exception):
+    """The run could not finish or its result is not usable (exit 1)."""
+
+
 def _size(s: str):
     try:
         w, h = (int(v) for v in s.lower().split("x"))
@@ -91,6 +99,33 @@ def write_log(path: Path, log: list):
     path.write_text("".join(json.dumps(e) + "\n" for e in log))
 
 
+def input_fingerprint(a, scene) -> dict:
+    """What a checkpoint was made from: the resolved data path, the frame names, the size, a hash of the images
+    and the reading options.  --resume refuses when any differs."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha1(np.ascontiguousarray(scene.images).tobytes()).hexdigest()
+    return {"data": str(Path(a.data).resolve()), "names": list(scene.names), "size": list(scene.size),
+            "images_sha1": h, "width": a.width, "downscale": a.downscale, "max_frames": a.max_frames,
+            "fov_deg": a.fov_deg}
+
+
+def load_checkpoint(ck: Path) -> dict:
+    """A checkpoint, loaded safely (weights_only: plain tensors and containers, never code)."""
+    import torch
+
+    try:
+        state = torch.load(ck, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated, empty, foreign or hostile files all end here
+        raise UsageError(f"{ck}: cannot be read as a ctnerf-lite checkpoint ({type(e).__name__}); remove it to "
+                         f"start again, or choose another --out") from None
+    if not isinstance(state, dict) or not {"config", "done_frames", "poses", "field"} <= set(state):
+        raise UsageError(f"{ck}: not a ctnerf-lite checkpoint (keys missing); remove it or choose another --out")
+    return state
+
+
 def registration_report(scene, res) -> dict:
     """report.json: which frames were registered, and for the others why (frame_quality's records)."""
     per = [{"name": scene.names[r["frame"]], **r} for r in res.quality]
@@ -170,25 +205,48 @@ def cmd_run(a) -> int:
     cfg = config_from_args(a)
     out = Path(a.out)
     ck = out / "checkpoint.pt"
-    resume_state = None
-    if ck.is_file():
-        if not a.resume:
-            print(f"error: {out} already holds a run; pass --resume to continue it or choose another --out",
-                  file=sys.stderr)
-            return 2
-        resume_state = torch.load(ck, map_location="cpu", weights_only=False)
-        saved = resume_state["config"]
-        diff = {k: (saved.get(k), v) for k, v in cfg.to_dict().items() if saved.get(k) != v and k != "device"}
-        if diff:
-            print(f"error: --resume with different settings than the checkpoint: {diff}", file=sys.stderr)
-            return 2
-        print(f"resuming from {ck} (frame {resume_state['done_frames']}, "
-              f"{'finished' if resume_state['finished'] else 'in progress'})")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    if a.max_frames is not None and a.max_frames < cfg.n_init + 1:
+        raise UsageError(f"--max-frames {a.max_frames}: must be at least N_init + 1 = {cfg.n_init + 1}")
+    # validate everything before any work or any file is written
     full = load_scene(a.data, fov_deg=a.fov_deg)
     if a.max_frames:
         full = full.subset(slice(0, a.max_frames))
     scene = full.resized(width=a.width, downscale=None if a.width else a.downscale)
-    out.mkdir(parents=True, exist_ok=True)
+    from ctnerf_lite.ctnerf import split_frames
+
+    n_train = len(split_frames(len(scene), cfg.test_every)[0])
+    if n_train < cfg.n_init + 1:
+        raise UsageError(f"{a.data}: {len(scene)} frames ({n_train} for training); CT-NeRF needs at least "
+                         f"N_init + 1 = {cfg.n_init + 1} training frames")
+    from ctnerf_lite.matchers import require
+
+    require(cfg.matcher)  # a missing learned matcher is named now, not after the first frames
+    fingerprint = input_fingerprint(a, scene)
+    resume_state = None
+    if ck.is_file():
+        if not a.resume:
+            raise UsageError(f"--out {out}: already holds a run; pass --resume to continue it or choose another --out")
+        resume_state = load_checkpoint(ck)
+        saved = resume_state["config"]
+        diff = {k: (saved.get(k), v) for k, v in cfg.to_dict().items() if saved.get(k) != v and k != "device"}
+        if diff:
+            raise UsageError(f"--resume: the settings differ from the checkpoint's: {diff}")
+        old = resume_state.get("fingerprint")
+        if old is not None and old != fingerprint and not a.force_resume:
+            what = [k for k in fingerprint if old.get(k) != fingerprint[k]]
+            raise UsageError(f"--resume: {ck} was made from other input ({', '.join(what)} differ: "
+                             f"{old.get('data')} vs {fingerprint['data']}); use another --out, or --force-resume")
+        print(f"resuming from {ck} (frame {resume_state['done_frames']}, "
+              f"{'finished' if resume_state['finished'] else 'in progress'})")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise UsageError(f"--out {out}: cannot write there ({e.strerror})") from None
     sx = scene.size[0] / full.size[0]
     up = upsample_factor(full.size[0], cfg.match_upsample_below)
     print(f"{len(scene)} frames at {scene.size[0]}x{scene.size[1]} (matching at {full.size[0]}x{full.size[1]}"
@@ -203,9 +261,17 @@ def cmd_run(a) -> int:
 
     def checkpoint(state):
         tmp = ck.with_suffix(".tmp")
-        torch.save(state, tmp)
-        os.replace(tmp, ck)
-        write_log(out / "log.jsonl", state["log"])
+        state["fingerprint"] = fingerprint
+        try:
+            torch.save(state, tmp)
+            os.replace(tmp, ck)
+            write_log(out / "log.jsonl", state["log"])
+        except (OSError, RuntimeError) as e:  # torch reports a full disk as RuntimeError
+            tmp.unlink(missing_ok=True)
+            nospace = getattr(e, "errno", None) == 28 or "No space" in str(e) or "file write failed" in str(e)
+            raise RunFailed(f"{ck}: could not write the checkpoint ("
+                            f"{'no space left on the device' if nospace else e}); the previous checkpoint is "
+                            f"intact, free some space and --resume") from None
 
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -216,6 +282,10 @@ def cmd_run(a) -> int:
     except KeyboardInterrupt:
         print(f"\ninterrupted: the last checkpoint is {ck}; continue with --resume", file=sys.stderr)
         return 130
+    except FloatingPointError as e:
+        msg = str(e).replace("the last checkpoint is intact", f"the last checkpoint in {ck} is intact"
+                             if ck.is_file() else "no checkpoint was written yet")
+        raise RunFailed(f"numerical failure: {msg} (check the settings, e.g. learning rates, near/far)") from None
     secs = time.perf_counter() - t0
     metrics = {"seconds": round(secs, 1)}
     report = registration_report(scene, res)
@@ -289,6 +359,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-frames", type=int, default=None)
     r.add_argument("--fov-deg", type=float, default=None, help="horizontal field of view for a plain image folder")
     r.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    r.add_argument("--force-resume", action="store_true",
+                   help="resume even though the input differs from the checkpoint's (you know why)")
     r.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override any config field")
     r.set_defaults(fn=cmd_run)
     d = sub.add_parser("demo", help="the main job on the embedded default scene")
@@ -299,14 +371,43 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run a subcommand; every user-facing failure is one line ``ctnerf-lite: error: <what>: <cause>`` with exit
+    2 (bad input) or 1 (the run failed); ``--debug`` shows the traceback instead."""
+    from ctnerf_lite.config import ConfigError
+    from ctnerf_lite.matchers import MatcherUnavailable
     from data_tools import SceneError
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [x for x in argv if x != "--debug"]
     a = build_parser().parse_args(argv)
+
+    def say(msg, code):
+        print(f"ctnerf-lite: error: {msg}", file=sys.stderr)
+        return code
+
     try:
         return a.fn(a)
-    except SceneError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except (SceneError, UsageError, ConfigError) as e:
+        if debug:
+            raise
+        return say(e, 2)
+    except MatcherUnavailable as e:
+        if debug:
+            raise
+        return say(f"--matcher {getattr(a, 'matcher', '')}: {e}", 2)
+    except RunFailed as e:
+        if debug:
+            raise
+        return say(e, 1)
+    except OSError as e:
+        if debug:
+            raise
+        return say(f"{e.filename or ''}: {e.strerror or e}", 1)
+    except Exception as e:  # a bug: one line, and how to see more
+        if debug:
+            raise
+        return say(f"internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", 1)
 
 
 if __name__ == "__main__":

@@ -161,15 +161,66 @@ class Config:
     """Name of the preset this config came from."""
 
     def replace(self, **kw) -> "Config":
-        """A copy with some fields replaced (unknown names raise)."""
+        """A copy with some fields replaced (unknown names, wrong types and values out of range raise)."""
         names = {f.name for f in dataclasses.fields(self)}
         bad = set(kw) - names
         if bad:
-            raise ValueError(f"unknown config field(s): {', '.join(sorted(bad))}")
-        return dataclasses.replace(self, **kw)
+            raise ConfigError(f"unknown config field(s): {', '.join(sorted(bad))} (see ctnerf_lite/config.py)")
+        return dataclasses.replace(self, **kw).validate()
+
+    def validate(self) -> "Config":
+        """Check every field's type and allowed range (RANGES, CHOICES below); returns self or raises ConfigError."""
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+            ok = {"int": isinstance(v, int) and not isinstance(v, bool),
+                  "float": isinstance(v, (int, float)) and not isinstance(v, bool),
+                  "bool": isinstance(v, bool), "str": isinstance(v, str),
+                  "tuple": isinstance(v, (tuple, list))}.get(kind, True)
+            if not ok:
+                raise ConfigError(f"{f.name}: expected {kind}, got {v!r}")
+            if f.name in RANGES:
+                lo, hi = RANGES[f.name]
+                vals = v if isinstance(v, (tuple, list)) else [v]
+                if not all(lo <= x <= hi for x in vals):
+                    raise ConfigError(f"{f.name}: {v!r} is outside its allowed range [{lo}, {hi}]")
+            cuda = f.name == "device" and str(v).startswith("cuda")  # cuda:1 etc.
+            if f.name in CHOICES and v not in CHOICES[f.name] and not cuda:
+                raise ConfigError(f"{f.name}: {v!r} is not one of {', '.join(CHOICES[f.name])}")
+        if not self.far > self.near:
+            raise ConfigError(f"far ({self.far}) must be greater than near ({self.near})")
+        return self
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+class ConfigError(ValueError):
+    """A config field with an unknown name, a wrong type or a value outside its range."""
+
+
+INF = float("inf")
+#: allowed range (inclusive) of each numeric field; tuples are checked element by element
+RANGES = {
+    "mlp_depth": (1, 64), "mlp_width": (1, 4096), "mlp_skip": (0, 64), "pe_pos": (0, 32), "pe_dir": (0, 32),
+    "plane_res": (2, 4096), "plane_channels": (1, 256), "decoder_width": (1, 4096), "tv_weight": (0, INF),
+    "dist_weight": (0, INF), "n_samples": (2, 4096), "near": (1e-6, INF), "far": (1e-6, INF),
+    "box_radius": (1e-6, INF), "batch_rays": (1, 1 << 20), "n_m": (1, 1 << 24), "t_m": (0, 1),
+    "n_s_total": (1, 1 << 20), "reproj_weight": (0, INF), "reproj_cap": (0, INF), "epipolar_weight": (0, INF),
+"ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
+    "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "track_max_px": (1e-3, INF),
+    "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "n_init": (2, 1 << 16),
+    "n_window": (1, 1 << 16), "beta_init": (0, 1 << 30), "beta_track": (0, 1 << 30), "beta_window": (0, 1 << 30),
+    "beta_global": (0, 1 << 30), "beta_post": (0, 1 << 30), "lr_field": (1e-9, 1), "lr_pose": (1e-9, 0.1),
+    "lr_field_post": (1e-9, 1), "lr_pose_post": (1e-12, 0.1), "c2f_incremental": (0, 1), "c2f_post": (0, 1),
+    "lr_pose_track": (1e-9, 0.1), "min_edge_matches": (0, 1 << 24), "min_loop_matches": (0, 1 << 24),
+    "quality_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF), "test_every": (0, 1 << 16),
+    "seed": (0, 2**63 - 1), "threads": (0, 1024),
+}
+#: allowed values of each text field
+CHOICES = {"field": ("triplane", "mlp"), "bounds": ("fixed", "auto"), "matcher": ("sift", "dense", "lightglue", "roma"),
+           "method": ("ctnerf", "barf", "cf-nerf"), "edges": ("neighbors", "near", "loop"),
+           "track_init": ("previous", "pnp", "best"), "init_rot": ("fixed", "essential"), "device": ("cpu", "cuda")}
 
 
 PRESETS: dict[str, Config] = {
@@ -204,7 +255,7 @@ them."""
 def get_config(name: str = "lite", **overrides) -> Config:
     """A preset by name, with fields overridden."""
     if name not in PRESETS:
-        raise ValueError(f"unknown preset '{name}' (choose from {', '.join(PRESETS)})")
+        raise ConfigError(f"unknown preset '{name}' (choose from {', '.join(PRESETS)})")
     return PRESETS[name].replace(**overrides)
 
 

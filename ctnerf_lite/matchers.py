@@ -295,11 +295,7 @@ def match_lightglue(img1, img2, n_features: int = 2048, upsample_below: int = 32
 
 def match_roma(img1, img2, n: int = 10000):
     """RoMa dense matching through ``romatch`` (weights must be in the torch hub cache)."""
-    try:
-        import romatch  # noqa: F401
-    except ImportError:
-        raise MatcherUnavailable("matcher 'roma' needs the romatch package and its weights: pip install romatch, "
-                                 "then place roma_outdoor and dinov2 weights in $TORCH_HOME/hub/checkpoints") from None
+    require("roma")
     ck = Path(__import__("torch").hub.get_dir()) / "checkpoints"
     if not ck.is_dir() or not any("roma" in f.name for f in ck.iterdir()) or not any("dinov2" in f.name
                                                                                      for f in ck.iterdir()):
@@ -320,6 +316,21 @@ def match_roma(img1, img2, n: int = 10000):
 
 
 METHODS = {"sift": match_sift, "dense": match_dense, "lightglue": match_lightglue, "roma": match_roma}
+
+
+def require(method: str):
+    """Raise MatcherUnavailable (one line naming what to install) unless ``method`` can run here; no matching."""
+    if method == "lightglue":
+        _lightglue_models()
+    elif method == "roma":
+        try:
+            import romatch  # noqa: F401
+        except ImportError:
+            raise MatcherUnavailable("matcher 'roma' needs the romatch package and its weights: pip install "
+                                     "romatch, then place roma_outdoor and dinov2 weights in "
+                                     "$TORCH_HOME/hub/checkpoints") from None
+    elif method not in METHODS:
+        raise ValueError(f"unknown matcher '{method}' (choose from {', '.join(METHODS)})")
 
 
 def match(img1, img2, method: str = "sift", **kw):

@@ -1,0 +1,79 @@
+"""Every bad input gets one line ``ctnerf-lite: error: ...`` and the right exit code; nothing is left behind."""
+import json
+
+import numpy as np
+import pytest
+
+from ctnerf_lite.cli import main
+from data_tools.synth import write_synthetic
+
+FAST = ["--preset", "smoke", "--set=beta_init=20", "--set=beta_track=2", "--set=beta_window=2",
+        "--set=beta_global=2", "--set=beta_post=5", "--set=batch_rays=64", "--set=n_samples=8"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("d") / "scene", "orbit", 6, (48, 36), ss=1, arc_deg=72.0)
+
+
+def _run(capsys, *args):
+    code = main(["run", *map(str, args)])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return code, err
+
+
+CASES = [  # (name, extra arguments, exit code, words the one line must contain)
+    ("too few frames", ["--max-frames", "3"], 2, ["--max-frames 3", "at least"]),
+    ("max-frames 0", ["--max-frames", "0"], 2, ["--max-frames 0"]),
+    ("unknown field", ["--set=nonexistent_field=1"], 2, ["unknown config field", "nonexistent_field"]),
+    ("wrong type", ["--set=n_samples=abc"], 2, ["n_samples", "expected int"]),
+    ("out of range", ["--set=lr_pose=1e6"], 2, ["lr_pose", "allowed range"]),
+    ("near 0", ["--set=near=0"], 2, ["near"]),
+    ("negative width", ["--width", "-5"], 2, ["width"]),
+    ("zero downscale", ["--downscale", "0"], 2, ["downscale"]),
+    ("missing weights", ["--matcher", "roma"], 2, ["--matcher roma", "romatch"]),
+]
+
+
+@pytest.mark.parametrize("name,extra,code,words", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_one_line(data, tmp_path, capsys, name, extra, code, words):
+    out = tmp_path / "out"
+    got, err = _run(capsys, data, "--out", out, *FAST, *extra)
+    line = [x for x in err.splitlines() if x.startswith("ctnerf-lite: error:")]
+    assert got == code and len(line) == 1, err
+    assert all(w in line[0] for w in words), line[0]
+    if code == 2:
+        assert not out.exists()  # validation fails before any work: no empty OUT left
+
+
+def test_out_is_a_file_and_unreadable_checkpoint(data, tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    code, err = _run(capsys, data, "--out", f, *FAST)
+    assert code == 2 and "exists and is not a folder" in err
+    out = tmp_path / "out"
+    out.mkdir()
+    for content in (b"", b"PK\x03\x04 truncated", np.random.default_rng(0).bytes(500)):
+        (out / "checkpoint.pt").write_bytes(content)
+        code, err = _run(capsys, data, "--out", out, *FAST, "--resume")
+        assert code == 2 and "cannot be read as a ctnerf-lite checkpoint" in err
+
+
+def test_resume_with_other_data_is_refused(data, tmp_path, capsys):
+    out = tmp_path / "out"
+    code, _ = _run(capsys, data, "--out", out, *FAST, "--set=quality_min_matches=0",
+                   "--set=quality_max_sampson_px=1e9")
+    assert code == 0
+    before = (out / "transforms.json").read_text()
+    other = write_synthetic(tmp_path / "other", "free", 6, (48, 36), seed=3, ss=1)
+    code, err = _run(capsys, other, "--out", out, *FAST, "--resume", "--set=quality_min_matches=0",
+                     "--set=quality_max_sampson_px=1e9")
+    assert code == 2 and "made from other input" in err and "names" not in err.split("(")[0]
+    assert "images_sha1" in err
+    assert (out / "transforms.json").read_text() == before  # nothing overwritten
+    code, err = _run(capsys, data, "--out", out, *FAST, "--resume", "--width", "32",
+                     "--set=quality_min_matches=0", "--set=quality_max_sampson_px=1e9")
+    assert code == 2 and "width" in err
+    meta = json.loads((out / "transforms.json").read_text())
+    assert len(meta["frames"]) == 6

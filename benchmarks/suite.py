@@ -273,12 +273,13 @@ def table(rows: list) -> str:
     return "\n".join(lines)
 
 
-SCALING = [("frames", n, (160, 120)) for n in (30, 60, 120)] + [("size", 30, s) for s in ((96, 72), (160, 120),
-                                                                                             (240, 180), (320, 240))]
+SCALING = [("frames", n, (96, 72)) for n in (30, 60, 120)] + [("size", 30, s) for s in ((160, 120), (320, 240))]
+"""(what varies, frames, size): one free path; the 30-frame 96x72 run serves both rows."""
 
 
 def scaling(preset: str, out: Path, fresh: bool, threads: int) -> str:
-    """Wall time, peak RSS and time per stage vs frames (30, 60, 120) and vs resolution (96x72 .. 320x240)."""
+    """Wall time, peak RSS and time per stage vs frames (30, 60, 120) and vs resolution (96x72 .. 320x240), one
+    case at a time (timings are only comparable alone on the machine)."""
     rows = []
     for kind, n, size in SCALING:
         c = Case(f"scale_{n}_{size[0]}", f"{kind}", trajectory="free", frames=n, size=size, seed=21)

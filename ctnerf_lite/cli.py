@@ -382,32 +382,23 @@ def main(argv=None) -> int:
     argv = [x for x in argv if x != "--debug"]
     a = build_parser().parse_args(argv)
 
-    def say(msg, code):
-        print(f"ctnerf-lite: error: {msg}", file=sys.stderr)
-        return code
-
     try:
         return a.fn(a)
-    except (SceneError, UsageError, ConfigError) as e:
+    except Exception as e:  # KeyboardInterrupt is not an Exception: cmd_run answers it with exit 130
         if debug:
             raise
-        return say(e, 2)
-    except MatcherUnavailable as e:
-        if debug:
-            raise
-        return say(f"--matcher {getattr(a, 'matcher', '')}: {e}", 2)
-    except RunFailed as e:
-        if debug:
-            raise
-        return say(e, 1)
-    except OSError as e:
-        if debug:
-            raise
-        return say(f"{e.filename or ''}: {e.strerror or e}", 1)
-    except Exception as e:  # a bug: one line, and how to see more
-        if debug:
-            raise
-        return say(f"internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", 1)
+        if isinstance(e, (SceneError, UsageError, ConfigError)):
+            msg, code = str(e), 2
+        elif isinstance(e, MatcherUnavailable):
+            msg, code = f"--matcher {getattr(a, 'matcher', '')}: {e}", 2
+        elif isinstance(e, RunFailed):
+            msg, code = str(e), 1
+        elif isinstance(e, OSError):
+            msg, code = f"{e.filename or ''}: {e.strerror or e}", 1
+        else:  # a bug: one line, and how to see more
+            msg, code = f"internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", 1
+        print(f"ctnerf-lite: error: {msg}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

@@ -207,6 +207,7 @@ def rescore(c: Case, row: dict, preset: str, out: Path, tag: str = "") -> dict:
     q = quality_from_state(state, scene.Ks, cfg.quality_max_sampson_px, cfg.quality_min_matches)
     reg = [r["frame"] for r in q if r["registered"]]
     c2w = compose_update(state["poses"]["base"], state["poses"]["xi"]).detach().double().numpy()
+    c2w[sorted(state.get("deferred", {}))] = np.nan  # a deferred frame's pose is only a start, never a result
     e_all, e_reg = errors(c2w, scene.c2w), errors(c2w, scene.c2w, reg)
     row = dict(row, registered=len(reg), rot_mean_all=e_all["rot_mean"], rescored=True,
                unregistered=[r["frame"] for r in q if not r["registered"]])

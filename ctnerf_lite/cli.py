@@ -170,25 +170,26 @@ def evaluate_poses(res, gt_c2w) -> dict:
 
     reg = res.registered
     tr = [i for i in res.train if i in reg]
+    posed = [i for i in range(len(res.c2w)) if np.isfinite(res.c2w[i]).all()]  # deferred frames have no pose
     if len(tr) < 3:  # too few registered frames to align on: align on all, the numbers say how bad it is
-        tr = list(res.train)
+        tr = [i for i in res.train if i in posed]
     sim = align_sim3(res.c2w[tr], gt_c2w[tr])
     err = pose_errors(res.c2w, gt_c2w, align=sim)
     C = gt_c2w[:, :3, 3]
     extent = float(np.linalg.norm(C.max(0) - C.min(0)))
-    idx = np.array(reg if reg else range(len(res.c2w)), int)
+    idx = np.array(reg if reg else posed, int)
     te = np.array([i for i in res.test if i in reg], dtype=int)
     return {"frames": len(res.c2w), "registered": len(reg),
             "rot_mean_deg": float(err["rot_deg"][idx].mean()),
             "rot_median_deg": float(np.median(err["rot_deg"][idx])),
-            "rot_mean_all_deg": err["rot_mean"],
+            "rot_mean_all_deg": float(err["rot_deg"][posed].mean()),
             "trans_mean": float(err["trans"][idx].mean()),
             "trans_rel": float(err["trans"][idx].mean() / max(extent, 1e-12)), "extent": extent,
             "rot_mean_train_deg": float(err["rot_deg"][tr].mean()),
             "rot_mean_test_deg": float(err["rot_deg"][te].mean()) if len(te) else None,
             "rot_max_deg": float(err["rot_deg"][idx].max()),
-            "rot_deg": [round(float(v), 4) for v in err["rot_deg"]],
-            "trans": [round(float(v), 5) for v in err["trans"]]}
+            "rot_deg": [round(float(v), 4) if np.isfinite(v) else None for v in err["rot_deg"]],
+            "trans": [round(float(v), 5) if np.isfinite(v) else None for v in err["trans"]]}
 
 
 def cmd_run(a) -> int:

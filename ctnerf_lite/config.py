@@ -147,6 +147,17 @@ class Config:
     quality_max_sampson_px: float = 0.5
     """... and when the median epipolar (Sampson) error of those matches under the final poses is below this (px).
     Frames that fail are left out of transforms.json and listed in report.json with the reason."""
+    defer: bool = True
+    """Beyond the paper: check each frame right after tracking (matches, epipolar error); on failure match it
+    against every posed frame and track again; still failing, defer it (never chain from a bad pose), retry it
+    after later frames are registered, and leave it unregistered (with the reason) if it never passes."""
+    defer_min_matches: int = 15
+    """Verified matches to posed frames a new frame needs before it is tracked (else the next rung, then deferral)."""
+    defer_sampson_px: float = 2.0
+    """Median Sampson error (px) above which a just-tracked frame counts as failed (looser than the final check:
+    window and global BA have not refined it yet)."""
+    defer_retry_every: int = 4
+    """Retry the deferred frames after this many further frames were registered (and always before post)."""
     test_every: int = 0
     """Hold out every n-th frame (frames 7, 15, 23, ... for 8: the paper's protocol) as test views; 0 = none (every
     frame trains and is posed by the incremental chain: the default, what a pose tool is for)."""
@@ -214,7 +225,8 @@ RANGES = {
     "beta_global": (0, 1 << 30), "beta_post": (0, 1 << 30), "lr_field": (1e-9, 1), "lr_pose": (1e-9, 0.1),
     "lr_field_post": (1e-9, 1), "lr_pose_post": (1e-12, 0.1), "c2f_incremental": (0, 1), "c2f_post": (0, 1),
     "lr_pose_track": (1e-9, 0.1), "min_edge_matches": (0, 1 << 24), "min_loop_matches": (0, 1 << 24),
-    "quality_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF), "test_every": (0, 1 << 16),
+    "quality_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF),
+    "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24), "defer_retry_every": (1, 1 << 16), "test_every": (0, 1 << 16),
     "seed": (0, 2**63 - 1), "threads": (0, 1024),
 }
 #: allowed values of each text field
@@ -244,10 +256,11 @@ PRESETS: dict[str, Config] = {
 
 
 PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", epipolar_weight=0.0,
-                      reproj_weight=1.0, bounds="fixed", tracks=False, ba_weight=0.0, ds_weight=0.0)
+                      reproj_weight=1.0, bounds="fixed", tracks=False, ba_weight=0.0, ds_weight=0.0,
+                      defer=False)
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
 edges only, tracking from P_{i-1}, the first rotations held at identity, no epipolar term, the configured bounds,
-no tracks / sparse BA / depth supervision.
+no tracks / sparse BA / depth supervision, no deferral of failed frames.
 Field-side additions (tri-plane field, distortion loss, matching upsampled below 480 px) stay as the preset has
 them."""
 

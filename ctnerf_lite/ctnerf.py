@@ -954,7 +954,10 @@ def quality_from_state(state: dict, Ks, max_sampson_px: float = 2.0, min_matches
     Ks = torch.as_tensor(np.asarray(Ks), dtype=c2w.dtype)
     edges = [tuple(e) for e in state["edges"]] + [tuple(e) for e in state.get("test_edges", [])]
     frames = sorted(set(state["active"]) | {b for _, b in state.get("test_edges", [])})
-    return frame_quality(c2w, Ks, state["pairs"], edges, frames, max_sampson_px, min_matches)
+    recs = frame_quality(c2w, Ks, state["pairs"], edges, frames, max_sampson_px, min_matches)
+    recs += [{"frame": int(k), "matches": 0, "edges": [], "registered": False,
+              "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
+    return sorted(recs, key=lambda r: r["frame"])
 
 
 class Optimiser:
@@ -994,7 +997,9 @@ class Optimiser:
         self.tracks: Tracks | None = None  # multi-view tracks of the posed frames (sparse BA), rebuilt per frame
         self.points: nn.Parameter | None = None  # [tracks.n, 3] their 3D points, optimised with the poses
         self.points_opt = None
-        self.active: list = []  # training frames added so far
+        self.active: list = []  # training frames registered so far, in the order they joined
+        self.deferred: dict = {}  # frame -> why it failed its check (retried later; unregistered if it never passes)
+        self.since_retry = 0  # frames registered since the deferred ones were last retried
         self.done_frames = 0  # how many frames of the sequence have been processed
         self.log: list = []
         self.stage_count = 0
@@ -1011,10 +1016,19 @@ class Optimiser:
         q, p, c = self.pairs[key]
         return (q, p, c) if (i, j) == key else (p, q, c)
 
-    def add_edges(self, i: int, into: list | None = None):
-        """Edges from new frame i to earlier training frames, following cfg.edges (appended to ``into``)."""
+    def add_edges(self, i: int, into: list | None = None, wide: bool = False):
+        """Edges from frame i to posed training frames, following cfg.edges (appended to ``into``, each as (a, b)
+        with a < b).  ``wide``: the retry ladder's rung, every posed frame (nearest first) with enough matches."""
         into = self.edges if into is None else into
-        prev = [k for k in self.active if k < i]
+        have = {e for e in into if i in e}
+        if wide:
+            cands = sorted((k for k in self.active if k != i), key=lambda k: (abs(k - i), -k))
+            for k in cands:
+                e = (min(k, i), max(k, i))
+                if e not in have and len(self.pair(k, i)[0]) >= self.cfg.min_loop_matches:
+                    into.append(e)
+            return
+        prev = sorted(k for k in self.active if k < i)
         if not prev:
             return
         cands = [prev[-1]]
@@ -1025,14 +1039,22 @@ class Optimiser:
         near = set(prev[-3:])
         for n, k in enumerate(cands):
             q, _, _ = self.pair(k, i)
+            if (k, i) in have:
+                continue
             if n == 0:
                 if len(q) == 0:
-                    warnings.warn(f"frame {i}: no correspondences with frame {k}; it is tracked by the "
-                                  f"photometric loss alone", stacklevel=2)
+                    if not self.cfg.defer:
+                        warnings.warn(f"frame {i}: no correspondences with frame {k}; it is tracked by the "
+                                      f"photometric loss alone", stacklevel=2)
                     continue
                 into.append((k, i))
             elif len(q) >= (self.cfg.min_edge_matches if k in near else self.cfg.min_loop_matches):
                 into.append((k, i))
+
+    def edges_of(self, i: int, edges=None) -> list:
+        """The frames that share an edge with frame i (nearest first)."""
+        nb = {a if b == i else b for a, b in (self.edges if edges is None else edges) if i in (a, b)}
+        return sorted(nb, key=lambda k: (abs(k - i), -k))
 
     # ------------------------------------------------------------------ losses
     def alpha_incremental(self):
@@ -1244,17 +1266,15 @@ class Optimiser:
         frame i-1) with its centre from the same 3D points, whichever has the lower epipolar (Sampson) error over
         all of frame i's matches: the depth-free judge, since PnP on imperfect depth can trade rotation for
         translation."""
-        prev = max(k for k in self.active if k < i)
+        prev = min((k for k in self.active if k != i), key=lambda k: (abs(k - i), -k))  # nearest posed frame
         start = self.poses([prev])[0].detach()
         if self.cfg.track_init not in ("pnp", "best"):
             self.init_info[i] = "previous"
             return start
         self.init_info[i] = "previous (no matches)"
         Xs, ps, ms = [], [], []
-        for a, b in (self.edges if edges is None else edges):
-            if b != i:
-                continue
-            q, p, _ = self.pair(a, b)
+        for a in self.edges_of(i, edges):
+            q, p, _ = self.pair(a, i)
             if len(q) == 0:
                 continue
             with torch.no_grad():
@@ -1277,7 +1297,7 @@ class Optimiser:
         else:
             cands["pnp"] = (torch.tensor(res[0], dtype=torch.float32), f"{res[1]}/{len(X)} inliers")
         if self.cfg.track_init == "best" and ms and ms[0][0] == prev:
-            rel = essential_init(ms[0][1].numpy(), ms[0][2].numpy(), self.Ks_np[prev], self.Ks_np[i])
+            rel = essential_init(ms[0][1].numpy(), ms[0][2].numpy(), self.Ks_np[prev], self.Ks_np[i])  # prev -> i
             if rel is not None:
                 R = start[:3, :3].double().numpy() @ rel[0][:3, :3]
                 cr = centre_given_rotation(X, p_all, self.Ks_np[i], R)
@@ -1312,8 +1332,7 @@ class Optimiser:
     def track_frame(self, i: int, iters: int | None = None, lr: float | None = None):
         """Tracking: only P_i moves, the field is frozen; E = {I_prev, I_i}."""
         cfg = self.cfg
-        prevs = sorted({a for a, b in self.edges if b == i})
-        E = prevs + [i]
+        E = sorted(self.edges_of(i)) + [i]
         return self._optimise("track", i, cfg.beta_track if iters is None else iters, [i], E, False,
                               lr or cfg.lr_pose_track, photo_frames=[i], alpha=self.alpha_incremental())
 
@@ -1335,21 +1354,95 @@ class Optimiser:
             self.pose_test_frame(i)
             self.done_frames = i + 1
             return
-        self.add_edges(i)
-        self.update_tracks(self.active)  # points of the frames posed so far: a 2D-3D start for frame i
-        self.poses.set(i, self.initial_pose(i))
-        self.active.append(i)
-        if self.callback:
-            self.callback({"frame": i, "stage": "start", "init": self.init_info.get(i), "iterations": 0,
-                           "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}, self)
-        if cfg.use_tracking:
-            self.track_frame(i)
-        self.update_tracks(self.active)  # frame i's new tracks join once its pose is tracked
-        if cfg.use_window and cfg.method != "cf-nerf":
-            self.window_ba(i)
-        if cfg.use_global:
-            self.global_ba(i)
+        rec = self.register(i)
+        if rec["registered"]:
+            self.update_tracks(self.active)  # frame i's new tracks join once its pose is tracked
+            if cfg.use_window and cfg.method != "cf-nerf":
+                self.window_ba(i)
+            if cfg.use_global:
+                self.global_ba(i)
+            self.since_retry += 1
+            if self.deferred and self.since_retry >= cfg.defer_retry_every:
+                self.retry_deferred()
+        else:
+            self.defer(i, rec["reason"])
         self.done_frames = i + 1
+
+    # registration that knows when it failed (beyond the paper): check, retry, defer
+    def frame_check(self, i: int) -> dict:
+        """Frame i's registration record right after tracking: its verified matches to posed frames and their
+        median epipolar error under the current poses (:func:`frame_quality`, threshold cfg.defer_sampson_px)."""
+        return frame_quality(self.poses().detach(), self.Ks, self.pairs, [e for e in self.edges if i in e], [i],
+                             self.cfg.defer_sampson_px, self.cfg.defer_min_matches)[0]
+
+    def register(self, i: int, retry: bool = False) -> dict:
+        """Edges, initial pose and tracking of training frame i, then the check; the retry ladder on failure:
+        rung 1 the configured edges (rung skipped on a ``retry``), rung 2 every posed frame.  With cfg.defer off,
+        rung 1 only and the frame always counts as registered (the paper).  On failure frame i leaves the
+        active set and its edges are dropped.  -> the check record."""
+        cfg = self.cfg
+        rungs = (["edges"] if not retry else []) + (["all posed frames"] if cfg.defer else [])
+        rec = {"registered": False, "reason": "no posed frame to match"}
+        for rung in rungs:
+            self.add_edges(i, wide=rung != "edges")
+            n = sum(len(self.pair(a, i)[0]) for a in self.edges_of(i))
+            if cfg.defer and n < cfg.defer_min_matches:
+                rec = {"registered": False, "matches": n,
+                       "reason": f"only {n} verified matches to posed frames (< {cfg.defer_min_matches}) "
+                                 f"after matching against {rung}"}
+                continue
+            self.update_tracks(self.active)  # points of the frames posed so far: a 2D-3D start for frame i
+            self.poses.set(i, self.initial_pose(i))
+            if rung != "edges" or retry:
+                self.init_info[i] = f"{self.init_info[i]}; retry against {rung}"
+            self.active.append(i)
+            if self.callback:
+                self.callback({"frame": i, "stage": "start", "init": self.init_info.get(i), "iterations": 0,
+                               "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}, self)
+            if cfg.use_tracking:
+                self.track_frame(i)
+            if not cfg.defer:
+                return {"registered": True}
+            rec = self.frame_check(i)
+            if rec["registered"]:
+                return rec
+            rec["reason"] += f" after tracking against {rung}"
+            self.active.remove(i)
+        self.edges = [e for e in self.edges if i not in e]
+        if not cfg.defer:
+            rec["registered"] = True  # nothing to match at all: the paper's chain goes on from P_{i-1}
+        return rec
+
+    def defer(self, i: int, reason: str):
+        """Leave frame i out of the chain for now (its pose is not a start for anyone) and log why."""
+        self.deferred[i] = reason
+        entry = {"frame": i, "stage": "defer", "iterations": 0, "photo": float("nan"), "reproj": float("nan"),
+                 "seconds": 0.0, "reason": reason}
+        self.log.append(entry)
+        if self.callback:
+            self.callback(entry, self)
+
+    def retry_deferred(self):
+        """Next-best view: retry the deferred frames, the one with most matches to posed frames first; each that
+        passes joins the chain and global BA refines it with the rest."""
+        self.since_retry = 0
+        progress = True
+        while self.deferred and progress:
+            progress = False
+            count = {k: sum(len(self.pair(a, k)[0]) for a in self.active) for k in self.deferred}
+            for k in sorted(self.deferred, key=lambda k: -count[k]):
+                rec = self.register(k, retry=True)
+                if not rec["registered"]:
+                    self.deferred[k] = rec["reason"]
+                    continue
+                del self.deferred[k]
+                self.log.append({"frame": k, "stage": "undefer", "iterations": 0, "photo": float("nan"),
+                                 "reproj": float("nan"), "seconds": 0.0, "init": self.init_info.get(k)})
+                self.update_tracks(self.active)
+                if self.cfg.use_global:
+                    self.global_ba(k)
+                progress = True
+                break  # the chain changed: count again
 
     # held-out frames: posed against the frozen field, never trained on
     def pose_test_frame(self, i: int, iters: int | None = None, alpha="incremental"):
@@ -1384,6 +1477,8 @@ class Optimiser:
     def post_optimise(self):
         """Post optimisation: all training frames; lrs decay exponentially; coarse-to-fine alpha ramps up (BARF)."""
         cfg = self.cfg
+        if self.deferred:
+            self.retry_deferred()
         self.update_tracks(self.active)
         ramp, decay = self.post_schedules(self.alpha_incremental())
         self._optimise("post", self.N - 1, cfg.beta_post, self.active, self.active, True, cfg.lr_pose_post[0],
@@ -1410,7 +1505,7 @@ class Optimiser:
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict(), "field_opt": self.field_opt.state_dict(),
                 "poses": self.poses.state_dict(), "pairs": self.pairs, "edges": self.edges, "active": self.active,
-                "test_edges": self.test_edges,
+                "test_edges": self.test_edges, "deferred": self.deferred, "since_retry": self.since_retry,
                 "done_frames": self.done_frames, "log": self.log, "stage_count": self.stage_count,
                 "finished": self.finished, "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
                 "bounds": (self.box.center, self.box.radius, self.near, self.far), "init_info": self.init_info,
@@ -1428,6 +1523,7 @@ class Optimiser:
             c, r, self.near, self.far = s["bounds"]
             self.box = SceneBox(c, r)
         self.init_info = dict(s.get("init_info", {}))
+        self.deferred, self.since_retry = dict(s.get("deferred", {})), s.get("since_retry", 0)
         self.gen.set_state(s["gen"])
         torch.set_rng_state(s["torch_rng"])
 
@@ -1439,11 +1535,17 @@ class Optimiser:
             edges = [(a, b) for a, b in zip(frames[:-1], frames[1:])]
             for a, b in edges:
                 self.pair(a, b)
-        return frame_quality(self.poses().detach(), self.Ks, self.pairs, edges, frames,
+        recs = frame_quality(self.poses().detach(), self.Ks, self.pairs, edges, frames,
                              self.cfg.quality_max_sampson_px, self.cfg.quality_min_matches)
+        recs += [{"frame": int(k), "matches": int(sum(len(self.pair(a, k)[0]) for a in self.active)), "edges": [],
+                  "registered": False, "reason": f"deferred and never registered: {why}"}
+                 for k, why in self.deferred.items()]
+        return sorted(recs, key=lambda r: r["frame"])
 
     def result(self) -> Result:
-        return Result(self.poses().detach().cpu().double().numpy(), self.field, self.log, list(self.train),
+        c2w = self.poses().detach().cpu().double().numpy()
+        c2w[sorted(self.deferred)] = np.nan  # no pose: never a guess written as if it were one
+        return Result(c2w, self.field, self.log, list(self.train),
                       list(self.test), self.box, self.near, self.far, self.cfg,
                       [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], self.quality())
 

@@ -270,11 +270,15 @@ def test_unregistrable_frame_is_reported_and_left_out(orbit96, tmp_path, capsys)
     cfg = get_config("smoke", test_every=0)
     res = run(images, K, cfg, _matcher(images, cfg), progress=False)
     q = {r["frame"]: r for r in res.quality}
-    assert not q[5]["registered"] and "verified matches" in q[5]["reason"], q[5]
+    assert not q[5]["registered"] and "deferred" in q[5]["reason"] and "verified matches" in q[5]["reason"], q[5]
     assert res.registered == [0, 1, 2, 3, 4, 6, 7], [(r["frame"], r["reason"]) for r in res.quality]
+    assert [e["frame"] for e in res.log if e["stage"] == "defer"] == [5]  # deferred when it came, never chained
+    assert not np.isfinite(res.c2w[5]).any() and np.isfinite(np.delete(res.c2w, 5, 0)).all()  # no pose, no guess
+    assert all(5 not in e[:2] for e in res.edges)  # its matches never enter a loss
+    assert "frame 5" not in " ".join(str(e.get("init")) for e in res.log if e["frame"] == 6)
     keep = res.registered
     err = pose_errors(res.c2w[keep], c2w[keep])
-    assert err["rot_mean"] <= 2.0, err["rot_mean"]
+    assert err["rot_mean"] <= 1.0, err["rot_mean"]  # the rest is unaffected (0.37 deg measured, clean 0.35)
     # through the CLI: the frame is named on stderr and in report.json, and absent from transforms.json
     data = tmp_path / "data"
     write_synthetic(data, "orbit", 8, (96, 72), arc_deg=96.0)  # the first 8 frames of the 30-frame orbit
@@ -308,3 +312,25 @@ def test_failed_reconstruction_exits_non_zero(tmp_path, capsys):
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     bad = {u["frame"]: u["reason"] for u in rep["unregistered"]}
     assert set(range(3, 8)) <= set(bad) and all("verified matches" in bad[k] for k in range(3, 8))
+
+
+def test_deferred_frame_is_registered_from_later_frames(orbit96):
+    """Next-best view: frame 4 shares no matches with the frames before it (its matcher answers nothing there),
+    only with later ones.  It is deferred when it comes, the chain goes on from frame 3, and a later retry
+    registers it against frames 5, 6, ... — accurately, and without having started anyone else's pose."""
+    imgs, _, K, c2w = orbit96
+    images = imgs[:9]
+    cfg = get_config("smoke", test_every=0, defer_retry_every=2)
+    full = _matcher(images, cfg)
+    empty = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+
+    def matcher(i, j):
+        return empty if (j == 4 and i < 4) else full(i, j)
+
+    res = run(images, K, cfg, matcher, progress=False)
+    stages = [(e["stage"], e["frame"]) for e in res.log if e["stage"] in ("defer", "undefer")]
+    assert stages == [("defer", 4), ("undefer", 4)], stages
+    assert res.registered == list(range(9)), [(r["frame"], r["reason"]) for r in res.quality]
+    assert all(min(e[:2]) >= 4 for e in res.edges if 4 in e[:2])  # its edges are to later frames only
+    err = pose_errors(res.c2w, c2w[:9])
+    assert err["rot_deg"][4] <= 1.0 and err["rot_mean"] <= 1.0, err["rot_deg"]

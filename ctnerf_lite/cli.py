@@ -1,4 +1,4 @@
-"""Command line: ``ctnerf-lite synth | info | demo | run | export``."""
+"""Command line: ``ctnerf-lite synth | info | demo | run | eval | table | export``."""
 from __future__ import annotations
 
 import argparse
@@ -133,7 +133,9 @@ def registration_report(scene, res) -> dict:
     return {"frames": len(scene), "registered": len(per) - len(bad),
             "unregistered": [{"name": r["name"], "frame": r["frame"], "reason": r["reason"]} for r in bad],
             "thresholds": {"min_matches": res.cfg.quality_min_matches,
-                           "max_sampson_px": res.cfg.quality_max_sampson_px},
+                           "max_sampson_px": res.cfg.quality_max_sampson_px,
+                           "warn_min_matches": res.cfg.warn_min_matches},
+            "warnings": res.warnings,
             "per_frame": per}
 
 
@@ -279,7 +281,7 @@ def cmd_run(a) -> int:
     t0 = time.perf_counter()
     try:
         res = run(scene.images, scene.Ks, cfg, matcher, resume_state=resume_state, checkpoint_fn=checkpoint,
-                  gt_depth=scene.depth)
+                  gt_depth=scene.depth, names=scene.names)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the last checkpoint is {ck}; continue with --resume", file=sys.stderr)
         return 130
@@ -305,10 +307,103 @@ def cmd_run(a) -> int:
         more = f" and {len(report['unregistered']) - 5} more" if len(report["unregistered"]) > 5 else ""
         print(f"warning: {n - k} of {n} frames could not be registered and are left out of transforms.json: "
               f"{names}{more}; see {out / 'report.json'}", file=sys.stderr)
+    for w in report["warnings"][:5]:
+        print(f"warning: {w['message']}", file=sys.stderr)
+    if len(report["warnings"]) > 5:
+        print(f"warning: {len(report['warnings']) - 5} more warnings in {out / 'report.json'}", file=sys.stderr)
     if k < max(cfg.n_init + 1, (n + 1) // 2):
         print(f"ctnerf-lite: error: {out}: the reconstruction failed: only {k} of {n} frames passed the "
               f"registration check (report.json lists why)", file=sys.stderr)
         return 1
+    return 0
+
+
+def _run_scene(out: Path, data: str | None):
+    """The DATA of run folder ``out``, loaded as the run loaded it (its checkpoint's fingerprint), and the
+    checkpoint (or None).  Refuses when the images differ from the run's."""
+    import hashlib
+
+    import numpy as np
+
+    from data_tools import load_scene
+
+    out = Path(out)
+    if not (out / "transforms.json").is_file():
+        raise UsageError(f"{out}: no transforms.json (not a finished ctnerf-lite run folder)")
+    state = load_checkpoint(out / "checkpoint.pt") if (out / "checkpoint.pt").is_file() else None
+    fp = (state or {}).get("fingerprint") or {}
+    data = data or fp.get("data")
+    if not data:
+        raise UsageError(f"{out}: pass DATA (the run's checkpoint does not name it)")
+    scene = load_scene(data, fov_deg=fp.get("fov_deg"))  # exactly as cmd_run reads it
+    if fp.get("max_frames"):
+        scene = scene.subset(slice(0, fp["max_frames"]))
+    scene = scene.resized(width=fp.get("width"), downscale=None if fp.get("width") else (fp.get("downscale") or 1))
+    if fp.get("images_sha1"):
+        h = hashlib.sha1(np.ascontiguousarray(scene.images).tobytes()).hexdigest()
+        if h != fp["images_sha1"]:
+            raise UsageError(f"{data}: not the images run {out} was made from (their hash differs)")
+    return scene, state
+
+
+def cmd_eval(a) -> int:
+    import json
+
+    from ctnerf_lite.evaluation import evaluate, summary_line
+
+    scene, state = _run_scene(Path(a.out), a.data)
+    if scene.c2w is None and not a.json:
+        print(f"note: {a.data or 'DATA'} has no ground-truth poses: image metrics only", file=sys.stderr)
+    try:
+        if a.iters < 0 or not a.lr > 0:
+            raise UsageError(f"--iters {a.iters} / --lr {a.lr}: need iters >= 0 and lr > 0")
+        r = evaluate(Path(a.out), scene, a.align, a.test_init, a.iters, state=state, lr=a.lr)
+    except ValueError as e:
+        raise RunFailed(f"{a.out}: {e}") from None
+    (Path(a.out) / "eval.json").write_text(json.dumps(r, indent=2))
+    for k in ("test_note", "lpips_note", "images_note"):
+        if r.get(k) and not a.json:
+            print(f"note: {r[k]}", file=sys.stderr)
+    if a.plots:
+        from ctnerf_lite.viz import eval_figures
+
+        for path in eval_figures(Path(a.out), scene, r, state):
+            print(f"figure: {path}", file=sys.stderr)
+    print(json.dumps(r) if a.json else summary_line(r))
+    return 0
+
+
+def cmd_table(a) -> int:
+    import json
+
+    from ctnerf_lite.evaluation import evaluate, results_table
+
+    rows = []
+    for out in a.outs:
+        cached = Path(out) / "eval.json"
+        if cached.is_file() and not a.fresh:
+            r = json.loads(cached.read_text())
+        else:
+            scene, state = _run_scene(Path(out), a.data)
+            r = evaluate(Path(out), scene, a.align, state=state)
+            cached.write_text(json.dumps(r, indent=2))
+        r["label"] = Path(out).name
+        rows.append(r)
+    md, csv = results_table(rows)
+    print(md, end="")
+    if a.csv:
+        Path(a.csv).write_text(csv)
+        print(f"csv: {a.csv}", file=sys.stderr)
+    return 0
+
+
+def cmd_export(a) -> int:
+    from ctnerf_lite.evaluation import export
+
+    if not (Path(a.out) / "transforms.json").is_file():
+        raise UsageError(f"{a.out}: no transforms.json (not a finished ctnerf-lite run folder)")
+    path = export(Path(a.out), a.format, Path(a.to))
+    print(f"wrote {a.format} to {path}")
     return 0
 
 
@@ -364,6 +459,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="resume even though the input differs from the checkpoint's (you know why)")
     r.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override any config field")
     r.set_defaults(fn=cmd_run)
+    e = sub.add_parser("eval", help="pose errors, test views after test-time pose optimisation, image metrics")
+    e.add_argument("out", help="a run folder (transforms.json, checkpoint.pt)")
+    e.add_argument("data", nargs="?", default=None, help="the run's DATA (default: the path its checkpoint names)")
+    e.add_argument("--json", action="store_true", help="print one JSON object (the schema is in the README)")
+    e.add_argument("--align", choices=["sim3", "sim3-rot"], default="sim3",
+                   help="Sim(3) on camera centres (BARF) or with one point along each optical axis (CF-NeRF)")
+    e.add_argument("--test-init", choices=["run", "neighbor", "sim3"], default="run",
+                   help="start of each test pose: the run's own (its matches; default), the nearest training frame "
+                        "(the paper's), or its GT mapped by the alignment (BARF's)")
+    e.add_argument("--iters", type=int, default=100, help="test-time pose optimisation iterations per test view")
+    e.add_argument("--lr", type=float, default=3e-3, help="test-time pose learning rate")
+    e.add_argument("--plots", action="store_true", help="also write the figures (aligned cameras, renders, "
+                                                        "per-frame errors, interpolated path) into OUT/figures")
+    e.set_defaults(fn=cmd_eval)
+    t = sub.add_parser("table", help="results table (paper layout) of several run folders")
+    t.add_argument("outs", nargs="+", metavar="OUT")
+    t.add_argument("--data", default=None, help="the runs' DATA (default: each checkpoint's)")
+    t.add_argument("--align", choices=["sim3", "sim3-rot"], default="sim3")
+    t.add_argument("--csv", default=None, help="also write the table as CSV here")
+    t.add_argument("--fresh", action="store_true", help="evaluate again even where OUT/eval.json exists")
+    t.set_defaults(fn=cmd_table)
+    x = sub.add_parser("export", help="write a run's cameras as nerfstudio, COLMAP text or TUM")
+    x.add_argument("out")
+    x.add_argument("--format", choices=["nerfstudio", "colmap", "tum"], required=True)
+    x.add_argument("--to", required=True, help="output folder")
+    x.set_defaults(fn=cmd_export)
     d = sub.add_parser("demo", help="the main job on the embedded default scene")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--preset", default="lite", choices=["smoke", "lite"])

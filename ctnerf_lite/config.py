@@ -158,6 +158,8 @@ class Config:
     window and global BA have not refined it yet)."""
     defer_retry_every: int = 4
     """Retry the deferred frames after this many further frames were registered (and always before post)."""
+    warn_min_matches: int = 25
+    """Warn (stderr, report.json) about consecutive registered frames with fewer verified matches than this."""
     test_every: int = 0
     """Hold out every n-th frame (frames 7, 15, 23, ... for 8: the paper's protocol) as test views; 0 = none (every
     frame trains and is posed by the incremental chain: the default, what a pose tool is for)."""
@@ -226,7 +228,8 @@ RANGES = {
     "lr_field_post": (1e-9, 1), "lr_pose_post": (1e-12, 0.1), "c2f_incremental": (0, 1), "c2f_post": (0, 1),
     "lr_pose_track": (1e-9, 0.1), "min_edge_matches": (0, 1 << 24), "min_loop_matches": (0, 1 << 24),
     "quality_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF),
-    "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24), "defer_retry_every": (1, 1 << 16), "test_every": (0, 1 << 16),
+    "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),
+    "warn_min_matches": (0, 1 << 24), "defer_retry_every": (1, 1 << 16), "test_every": (0, 1 << 16),
     "seed": (0, 2**63 - 1), "threads": (0, 1024),
 }
 #: allowed values of each text field

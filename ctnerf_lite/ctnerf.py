@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field as dc_field
 
 import numpy as np
 import torch
@@ -160,13 +160,22 @@ def _np64(a) -> np.ndarray:
     return a.detach().cpu().double().numpy() if torch.is_tensor(a) else np.asarray(a, np.float64)
 
 
-def align_sim3(est_c2w, gt_c2w) -> Sim3:
+def align_sim3(est_c2w, gt_c2w, with_rotation: bool = False) -> Sim3:
     """Sim(3) that best maps estimated camera centres onto ground truth (Umeyama, least squares).
 
     est_c2w, gt_c2w [N, 4, 4].  Centre both sets, SVD of the cross-covariance in float64,
-    fix a reflection, then the optimal scale.  Rotation of the cameras is not used.
+    fix a reflection, then the optimal scale.  Rotation of the cameras is not used (BARF's protocol) unless
+    ``with_rotation`` ("Sim(3) with rotation", CF-NeRF's protocol): each set also gets one point along every
+    optical axis, C + l R e_z, so the camera orientations pull on the alignment.  CF-NeRF takes l = 1 unit; here
+    l is each set's RMS centre spread, so the fit does not depend on the run's arbitrary scale (with both sets
+    in the same units and a spread of 1 it is CF-NeRF's).
     """
     X, Y = _np64(est_c2w)[:, :3, 3], _np64(gt_c2w)[:, :3, 3]
+    if with_rotation:
+        lx = np.sqrt(((X - X.mean(0)) ** 2).sum(1).mean())
+        ly = np.sqrt(((Y - Y.mean(0)) ** 2).sum(1).mean())
+        X = np.concatenate([X, X + lx * _np64(est_c2w)[:, :3, 2]])
+        Y = np.concatenate([Y, Y + ly * _np64(gt_c2w)[:, :3, 2]])
     if len(X) < 2:
         raise ValueError("align_sim3 needs at least 2 cameras")
     mx, my = X.mean(0), Y.mean(0)
@@ -184,16 +193,23 @@ def align_sim3(est_c2w, gt_c2w) -> Sim3:
 
 
 def rotation_error_deg(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
-    """Geodesic angle between rotations, degrees.  [..., 3, 3] x2 -> [...]."""
-    tr = np.einsum("...ij,...ij->...", R1, R2)  # trace(R1 R2^T)
-    return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
+    """Geodesic angle between rotations, degrees.  [..., 3, 3] x2 -> [...].
+
+    atan2(sin, cos) of the relative rotation R1 R2^T rather than arccos of its trace alone, which loses half the
+    digits near 0 (arccos(1 - e) ~ sqrt(2 e): 1e-16 of rounding reads as 1e-6 degrees)."""
+    R1, R2 = np.asarray(R1, np.float64), np.asarray(R2, np.float64)
+    D = R1 @ np.swapaxes(R2, -1, -2)
+    cos = (np.trace(D, axis1=-2, axis2=-1) - 1) / 2
+    w = np.stack([D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0], D[..., 1, 0] - D[..., 0, 1]], -1)
+    sin = np.linalg.norm(w, axis=-1) / 2
+    return np.degrees(np.arctan2(sin, cos))
 
 
 def pose_errors(est_c2w, gt_c2w, align: bool | Sim3 = True) -> dict:
     """Pose errors after Sim(3) alignment of camera centres.
 
-    Returns per-frame ``rot_deg`` and ``trans`` (camera-centre distance, in GT units), their
-    means, ``trans_rel`` (mean centre error / GT trajectory's bounding-box diagonal), the
+    Returns per-frame ``rot_deg``, ``trans`` (camera-centre distance, in GT units) and ``trans_w2c`` (BARF's:
+    distance of the world-to-camera translations), their means, ``trans_rel`` (mean centre error / GT trajectory's bounding-box diagonal), the
     ``extent`` used, and the alignment ``sim3``.
     """
     est, gt = _np64(est_c2w), _np64(gt_c2w)
@@ -201,9 +217,13 @@ def pose_errors(est_c2w, gt_c2w, align: bool | Sim3 = True) -> dict:
     al = sim.apply_c2w(est)
     rot = rotation_error_deg(al[:, :3, :3], gt[:, :3, :3])
     tr = np.linalg.norm(al[:, :3, 3] - gt[:, :3, 3], axis=-1)
+    # BARF's translation error: on the world-to-camera t = -R^T C of the aligned and the true camera
+    t_w2c = lambda P: -np.einsum("nji,nj->ni", P[:, :3, :3], P[:, :3, 3])  # noqa: E731  [N,3]
+    tr_w2c = np.linalg.norm(t_w2c(al) - t_w2c(gt), axis=-1)
     C = gt[:, :3, 3]
     extent = float(np.linalg.norm(C.max(0) - C.min(0)))
-    return {"rot_deg": rot, "trans": tr, "rot_mean": float(rot.mean()), "trans_mean": float(tr.mean()),
+    return {"rot_deg": rot, "trans": tr, "trans_w2c": tr_w2c, "rot_mean": float(rot.mean()),
+            "trans_mean": float(tr.mean()), "trans_w2c_mean": float(tr_w2c.mean()),
             "trans_rel": float(tr.mean() / max(extent, 1e-12)), "extent": extent, "sim3": sim, "aligned": al}
 
 
@@ -772,6 +792,7 @@ class Result:
     cfg: object
     edges: list  # (i, j, n_matches) used by the reprojection loss
     quality: list  # per frame: matches, epipolar residuals, registered (bool), reason (see frame_quality)
+    warnings: list = dc_field(default_factory=list)  # chain_warnings of the registered frames
 
     @property
     def registered(self) -> list:
@@ -944,6 +965,62 @@ def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_p
     return out
 
 
+def chain_warnings(c2w, Ks, pairs: dict, frames: list, min_matches: int = 25, min_parallax_px: float = 0.5,
+                   jump_ratio: float = 5.0, names: list | None = None) -> list:
+    """Warnings a user needs about the chain of posed ``frames`` (sorted indices), from the final poses and the
+    verified matches of each consecutive pair (depth-free):
+
+    - ``low-matches``: fewer than ``min_matches`` verified matches between consecutive frames;
+    - ``no-parallax``: the median residual of the matches under the rotation-only (infinite) homography
+      K_b R_b^T R_a K_a^-1 is below ``min_parallax_px``: the two views are (almost) the same or differ by a pure
+      rotation, so the frame's position (and the scene's depth) is not constrained by them;
+    - ``pose-jump``: a step between consecutive frames ``jump_ratio`` times the median step (centre distance, or
+      rotation angle when it is also above 15 degrees).
+    c2w [N,4,4], Ks [N,3,3] (tensors or arrays), pairs {(i, j): (q, p, conf)}, ``names`` label the frames in the
+    messages (default "frame <index>").  -> [{"frame", "kind", "message"}].
+    """
+    c2w, Ks = _np64(torch.as_tensor(c2w)), _np64(torch.as_tensor(Ks))
+
+    def nm(k):
+        return names[k] if names is not None else f"frame {k}"
+
+    out = []
+    steps = [(a, b) for a, b in zip(frames[:-1], frames[1:])]
+    for a, b in steps:
+        key = (min(a, b), max(a, b))
+        if key not in pairs:
+            continue
+        q, p, _ = (x.double().numpy() if torch.is_tensor(x) else np.asarray(x, np.float64) for x in pairs[key])
+        if len(q) < min_matches:
+            out.append({"frame": int(b), "kind": "low-matches",
+                        "message": f"{nm(b)}: only {len(q)} verified matches with {nm(a)} (< {min_matches}); "
+                                   f"its pose rests on little evidence"})
+        if len(q):
+            H = Ks[b] @ c2w[b, :3, :3].T @ c2w[a, :3, :3] @ np.linalg.inv(Ks[a])
+            x = np.concatenate([q, np.ones((len(q), 1))], 1) @ H.T
+            r = float(np.median(np.linalg.norm(x[:, :2] / x[:, 2:3] - p, axis=1)))
+            if r < min_parallax_px:
+                out.append({"frame": int(b), "kind": "no-parallax",
+                            "message": f"{nm(b)}: near-zero parallax with {nm(a)} (median {r:.2f} px after "
+                                       f"removing the rotation): the same view or a pure rotation, so its position "
+                                       f"is not constrained"})
+    if len(steps) >= 3:
+        C = c2w[:, :3, 3]
+        dist = np.array([np.linalg.norm(C[b] - C[a]) for a, b in steps])
+        ang = np.array([rotation_error_deg(c2w[a, :3, :3], c2w[b, :3, :3]) for a, b in steps])
+        md, ma = np.median(dist), np.median(ang)
+        for (a, b), d, g in zip(steps, dist, ang):
+            if np.isfinite(d) and d > jump_ratio * md and md > 0:
+                out.append({"frame": int(b), "kind": "pose-jump",
+                            "message": f"{nm(b)}: its centre moved {d / md:.1f}x the median step from {nm(a)}; "
+                                       f"check it (a wrong pose, or a cut in the sequence)"})
+            elif np.isfinite(g) and g > max(15.0, jump_ratio * ma):
+                out.append({"frame": int(b), "kind": "pose-jump",
+                            "message": f"{nm(b)}: it turned {g:.0f} deg from {nm(a)} ({g / max(ma, 1e-9):.1f}x "
+                                       f"the median step); check it"})
+    return out
+
+
 def quality_from_state(state: dict, Ks, max_sampson_px: float = 2.0, min_matches: int = 20) -> list:
     """:func:`frame_quality` of a checkpoint (``Optimiser.state_dict()``): judge a finished or stopped run again.
 
@@ -968,7 +1045,7 @@ class Optimiser:
     paper's concepts.
     """
 
-    def __init__(self, images, K, cfg, matcher, callback=None, gt_depth=None):
+    def __init__(self, images, K, cfg, matcher, callback=None, gt_depth=None, names=None):
         self.cfg = cfg
         self.dev = torch.device(cfg.device)
         self.images = torch.as_tensor(np.asarray(images), dtype=torch.float32, device=self.dev)
@@ -981,6 +1058,7 @@ class Optimiser:
         self.matcher = matcher
         self.callback = callback
         self.gt_depth = gt_depth  # diagnostics only (never a training signal)
+        self.names = names  # frame labels for warnings (default "frame <index>")
         torch.manual_seed(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.field = make_field(cfg).to(self.dev)
@@ -1458,6 +1536,12 @@ class Optimiser:
                               self.cfg.lr_pose_track, photo_frames=[i], edge_set=edges,
                               alpha=self.alpha_incremental() if alpha == "incremental" else alpha)
 
+    def test_time_pose(self, i: int, iters: int = 100, lr: float | None = None):
+        """Test-time pose optimisation for evaluation (paper supplementary): from its current pose, only P_i moves
+        under frame i's photometric loss against the frozen, finished field at full frequency (no matches)."""
+        return self._optimise("test_time", i, iters, [i], [i], False, lr or self.cfg.lr_pose_track,
+                              photo_frames=[i], alpha=None)
+
     def post_schedules(self, alpha0: float):
         """BARF-style schedules over progress u in [0, 1]: alpha ramps from alpha0 to all levels over
         cfg.c2f_post; field and pose learning rates decay exponentially between their post values."""
@@ -1544,21 +1628,30 @@ class Optimiser:
 
     def result(self) -> Result:
         c2w = self.poses().detach().cpu().double().numpy()
+        U, _, Vt = np.linalg.svd(c2w[:, :3, :3])  # float32 composition leaves ~1e-7 of non-orthogonality:
+        c2w[:, :3, :3] = U @ Vt  # write exact rotations (float64 SVD), so every export round-trips exactly
         c2w[sorted(self.deferred)] = np.nan  # no pose: never a guess written as if it were one
+        q = self.quality()
+        reg = [r["frame"] for r in q if r["registered"]]
+        for a, b in zip(reg[:-1], reg[1:]):
+            self.pair(a, b)  # consecutive registered frames are judged on their own matches
+        warn = chain_warnings(self.poses().detach(), self.Ks, self.pairs, reg, self.cfg.warn_min_matches,
+                              names=self.names)
         return Result(c2w, self.field, self.log, list(self.train),
                       list(self.test), self.box, self.near, self.far, self.cfg,
-                      [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], self.quality())
+                      [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], q, warn)
 
 
 def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint_fn=None, callback=None,
-        gt_depth=None, progress: bool = True) -> Result:
+        gt_depth=None, progress: bool = True, names: list | None = None) -> Result:
     """The whole method: init -> for each frame: track -> window BA -> global BA -> post.
 
     images [N,H,W,3] in [0,1], K [3,3] or per frame [N,3,3], cfg a Config, matcher(i, j) -> (q [M,2], p [M,2],
     conf [M]).
     ``checkpoint_fn(state)`` is called after every added frame and at the end; ``resume_state`` continues
     from such a state.  ``callback(entry, optimiser)`` is called after every stage.  ``gt_depth``
-    [N,H,W] enables the rendered-depth diagnostic in the log (never used for training).
+    [N,H,W] enables the rendered-depth diagnostic in the log (never used for training).  ``names`` label the
+    frames in the result's warnings.
     """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -1567,7 +1660,7 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
     if len(train) < cfg.n_init + 1:
         raise ValueError(f"too few frames: {n} given ({len(train)} for training after holding out every "
                          f"{cfg.test_every}th); CT-NeRF needs at least N_init + 1 = {cfg.n_init + 1} training frames")
-    opt = Optimiser(images, K, cfg, matcher, callback, gt_depth)
+    opt = Optimiser(images, K, cfg, matcher, callback, gt_depth, names)
     if resume_state is not None:
         opt.load_state_dict(resume_state)
     if opt.finished:

@@ -77,3 +77,21 @@ def test_resume_with_other_data_is_refused(data, tmp_path, capsys):
     assert code == 2 and "width" in err
     meta = json.loads((out / "transforms.json").read_text())
     assert len(meta["frames"]) == 6
+
+
+def test_identical_frames_warn_of_no_parallax(tmp_path, capsys):
+    """Six copies of one image: the poses collapse onto one (that much is right), and the run says, naming the
+    frames, that their positions are not constrained."""
+    import cv2
+
+    src = write_synthetic(tmp_path / "src", "orbit", 2, (64, 48), ss=1)
+    data = tmp_path / "same"
+    (data / "images").mkdir(parents=True)
+    img = cv2.imread(str(next((src / "images").glob("*.png"))))
+    for k in range(6):
+        cv2.imwrite(str(data / "images" / f"copy_{k}.png"), img)
+    code, err = _run(capsys, data, "--out", tmp_path / "out", "--fov-deg", "60", *FAST)
+    warn = [x for x in err.splitlines() if "near-zero parallax" in x]
+    assert warn and all(x.startswith("warning: copy_") for x in warn), err
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert {w["kind"] for w in rep["warnings"]} == {"no-parallax"}, rep["warnings"]

@@ -334,3 +334,43 @@ def test_deferred_frame_is_registered_from_later_frames(orbit96):
     assert all(min(e[:2]) >= 4 for e in res.edges if 4 in e[:2])  # its edges are to later frames only
     err = pose_errors(res.c2w, c2w[:9])
     assert err["rot_deg"][4] <= 1.0 and err["rot_mean"] <= 1.0, err["rot_deg"]
+
+
+def _project_matches(X, c2w_a, c2w_b, K):
+    """Exact matches of points X [M,3] between two cameras (numpy, pixel centres at +0.5 through K)."""
+    out = []
+    for P in (c2w_a, c2w_b):
+        x = (X - P[:3, 3]) @ P[:3, :3]
+        uv = x @ K.T
+        out.append(uv[:, :2] / uv[:, 2:3])
+    return out
+
+
+def test_chain_warnings_name_low_matches_no_parallax_and_jumps():
+    """Exact synthetic chain: cameras stepping 0.1 along x, one step of 1.0 (a jump), one pure rotation (no
+    parallax), one pair with 10 matches: each gets its warning and nothing else does."""
+    from ctnerf_lite.ctnerf import chain_warnings
+    from data_tools.synth import intrinsics
+
+    rng = np.random.default_rng(3)
+    K = intrinsics(96, 72, 60.0)
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 8], (200, 3))
+    C = [0.0, 0.1, 0.2, 0.3, 1.3, 1.4, 1.4, 1.5, 1.6]  # step 3->4 jumps; 5->6 only rotates
+    c2w = np.repeat(np.eye(4)[None], len(C), 0)
+    c2w[:, 0, 3] = C
+    c2w[6, :3, :3] = cv2_rodrigues([0, 0.05, 0])
+    pairs = {}
+    for a in range(len(C) - 1):
+        q, p = _project_matches(X[:10] if a == 7 else X, c2w[a], c2w[a + 1], K)
+        pairs[(a, a + 1)] = tuple(torch.as_tensor(v, dtype=torch.float32) for v in (q, p, np.ones(len(q))))
+    Ks = np.repeat(K[None], len(C), 0)
+    w = chain_warnings(c2w, Ks, pairs, list(range(len(C))), min_matches=25, names=[f"im{k}" for k in range(9)])
+    got = sorted((x["frame"], x["kind"]) for x in w)
+    assert got == [(4, "pose-jump"), (6, "no-parallax"), (8, "low-matches")], w
+    assert any(x["message"].startswith("im6: near-zero parallax with im5") for x in w)
+
+
+def cv2_rodrigues(r):
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(r, np.float64))[0]

@@ -60,7 +60,11 @@ def cmd_demo(a) -> int:
     args = ["run", str(data), "--out", str(out / "ctnerf"), "--preset", a.preset]
     if (out / "ctnerf" / "checkpoint.pt").is_file():
         args.append("--resume")
-    return main(args)
+    code = main(args)
+    if code != 0 or a.no_figures:
+        return code
+    # what it did, as pictures: aligned cameras, per-frame errors, input | rendered | depth, the interpolated path
+    return main(["eval", str(out / "ctnerf"), str(data), "--plots"])
 
 
 def _parse_value(v: str):
@@ -216,7 +220,7 @@ def cmd_run(a) -> int:
     full = load_scene(a.data, fov_deg=a.fov_deg)
     if a.max_frames:
         full = full.subset(slice(0, a.max_frames))
-    scene = full.resized(width=a.width, downscale=None if a.width else a.downscale)
+    scene = full.resized(width=a.width, downscale=None if a.width is not None else a.downscale)
     from ctnerf_lite.ctnerf import split_frames
 
     n_train = len(split_frames(len(scene), cfg.test_every)[0])
@@ -357,20 +361,21 @@ def cmd_eval(a) -> int:
     try:
         if a.iters < 0 or not a.lr > 0:
             raise UsageError(f"--iters {a.iters} / --lr {a.lr}: need iters >= 0 and lr > 0")
-        r = evaluate(Path(a.out), scene, a.align, a.test_init, a.iters, state=state, lr=a.lr)
+        r = evaluate(Path(a.out), scene, a.align, a.test_init, a.iters, state=state, lr=a.lr,
+                     frames="all" if a.all_frames else "registered")
     except ValueError as e:
         raise RunFailed(f"{a.out}: {e}") from None
     (Path(a.out) / "eval.json").write_text(json.dumps(r, indent=2))
     for k in ("test_note", "lpips_note", "images_note"):
         if r.get(k) and not a.json:
             print(f"note: {r[k]}", file=sys.stderr)
-    if a.plots:
+    if a.plots and not r.get("failed"):
         from ctnerf_lite.viz import eval_figures
 
         for path in eval_figures(Path(a.out), scene, r, state):
             print(f"figure: {path}", file=sys.stderr)
     print(json.dumps(r) if a.json else summary_line(r))
-    return 0
+    return 1 if r.get("failed") else 0
 
 
 def cmd_table(a) -> int:
@@ -381,11 +386,11 @@ def cmd_table(a) -> int:
     rows = []
     for out in a.outs:
         cached = Path(out) / "eval.json"
-        if cached.is_file() and not a.fresh:
-            r = json.loads(cached.read_text())
-        else:
+        want = "all" if a.all_frames else "registered"
+        r = json.loads(cached.read_text()) if cached.is_file() and not a.fresh else {}
+        if r.get("align") != a.align or r.get("frames", "registered") != want:
             scene, state = _run_scene(Path(out), a.data)
-            r = evaluate(Path(out), scene, a.align, state=state)
+            r = evaluate(Path(out), scene, a.align, state=state, frames=want)
             cached.write_text(json.dumps(r, indent=2))
         r["label"] = Path(out).name
         rows.append(r)
@@ -470,6 +475,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(the paper's), or its GT mapped by the alignment (BARF's)")
     e.add_argument("--iters", type=int, default=100, help="test-time pose optimisation iterations per test view")
     e.add_argument("--lr", type=float, default=3e-3, help="test-time pose learning rate")
+    e.add_argument("--all-frames", action="store_true",
+                   help="judge every frame's pose from the checkpoint, registration check ignored (as papers count)")
     e.add_argument("--plots", action="store_true", help="also write the figures (aligned cameras, renders, "
                                                         "per-frame errors, interpolated path) into OUT/figures")
     e.set_defaults(fn=cmd_eval)
@@ -478,6 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data", default=None, help="the runs' DATA (default: each checkpoint's)")
     t.add_argument("--align", choices=["sim3", "sim3-rot"], default="sim3")
     t.add_argument("--csv", default=None, help="also write the table as CSV here")
+    t.add_argument("--all-frames", action="store_true", help="every frame's pose from the checkpoints")
     t.add_argument("--fresh", action="store_true", help="evaluate again even where OUT/eval.json exists")
     t.set_defaults(fn=cmd_table)
     x = sub.add_parser("export", help="write a run's cameras as nerfstudio, COLMAP text or TUM")
@@ -488,6 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the main job on the embedded default scene")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--preset", default="lite", choices=["smoke", "lite"])
+    d.add_argument("--no-figures", action="store_true", help="skip the evaluation figures at the end")
     d.set_defaults(fn=cmd_demo)
     return ap
 

@@ -193,19 +193,46 @@ def view_metrics(opt: Optimiser, scene, frames: list, sim: Sim3 | None, test_ini
 # --------------------------------------------------------------------------------------------- one run
 
 
+def checkpoint_poses(state: dict) -> np.ndarray:
+    """Every processed frame's pose in a checkpoint, registration check ignored (deferred frames: NaN)."""
+    from .ctnerf import compose_update
+
+    P = compose_update(state["poses"]["base"], state["poses"]["xi"]).detach().double().numpy()
+    U, _, Vt = np.linalg.svd(P[:, :3, :3])
+    P[:, :3, :3] = U @ Vt
+    P[sorted(state.get("deferred", {}))] = np.nan
+    return P
+
+
 def evaluate(out: Path, scene, align: str = "sim3", test_init: str = "run", iters: int = 100,
-             max_train_views: int = 8, state: dict | None = None, lr: float = 3e-3) -> dict:
+             max_train_views: int = 8, state: dict | None = None, lr: float = 3e-3,
+             frames: str = "registered") -> dict:
     """The eval JSON of run folder ``out`` against ``scene`` (loaded as the run loaded it; see the module doc).
 
     ``state``: the run's checkpoint (image metrics need its field; without one only pose errors are given).
+    ``frames``: "registered" (the frames in transforms.json, those that passed the run's registration check) or
+    "all" (every frame's pose from the checkpoint, as papers' tables count them: a baseline is judged on all).
+    A run with fewer than 3 frames to align is reported as failed (``"failed"``: why), with no errors.
     """
     est, meta = read_estimate(out, scene.names)
+    if frames == "all":
+        if state is None:
+            raise ValueError("frames='all' needs the run's checkpoint.pt")
+        est = checkpoint_poses(state)
     train = meta.get("train")
     test = [i for i in meta.get("test", []) if np.isfinite(est[i]).all()]
-    res: dict = {"run": str(out), "method": meta.get("method"), "preset": meta.get("preset")}
+    res: dict = {"run": str(out), "method": meta.get("method"), "preset": meta.get("preset"), "frames": frames}
     sim = None
     if scene.c2w is not None:
-        pr = pose_report(est, scene.c2w, scene.names, align, train)
+        try:
+            pr = pose_report(est, scene.c2w, scene.names, align, train)
+        except ValueError as e:
+            n = int(np.isfinite(est.reshape(len(est), -1)).all(1).sum())
+            res.update(n_frames=len(scene), registered=n, align=align, rot_err_deg_mean=None,
+                       rot_err_deg_median=None, trans_err_mean=None, trans_err_rel_mean=None,
+                       trans_err_w2c_mean=None, per_frame=[], test=None, train_views=None,
+                       depth_rel_err_median=None, failed=f"the run failed: {e} (its report.json says why)")
+            return res
         sim = pr.pop("sim3")
         res.update(pr)
     else:
@@ -230,7 +257,7 @@ def evaluate(out: Path, scene, align: str = "sim3", test_init: str = "run", iter
     else:
         res["test_note"] = "the run held out no frames (--test-every 0): the image metrics are of training views"
         reg = [i for i in range(len(scene)) if np.isfinite(est[i]).all()]
-        pick = [reg[int(k)] for k in np.linspace(0, len(reg) - 1, min(max_train_views, len(reg)))]
+        pick = [reg[int(round(k))] for k in np.linspace(0, len(reg) - 1, min(max_train_views, len(reg)))]
         t = view_metrics(opt, scene, sorted(set(pick)), sim, optimise=False, lp=lp)
         res["train_views"] = t
         res["depth_rel_err_median"] = t["depth_rel_err_median"]
@@ -239,6 +266,8 @@ def evaluate(out: Path, scene, align: str = "sim3", test_init: str = "run", iter
 
 def summary_line(r: dict) -> str:
     """One line of numbers for a terminal."""
+    if r.get("failed"):
+        return f"{r['registered']}/{r['n_frames']} frames: {r['failed']}"
     parts = [f"{r['registered']}/{r['n_frames']} frames"]
     if r.get("rot_err_deg_mean") is not None:
         parts += [f"rotation {r['rot_err_deg_mean']:.3f} deg (median {r['rot_err_deg_median']:.3f})",
@@ -319,3 +348,41 @@ def export(out: Path, fmt: str, to: Path) -> Path:
     if fmt == "tum":
         return save_tum(to / "trajectory.tum", c2w)
     raise ValueError(f"--format must be nerfstudio, colmap or tum, got {fmt!r}")
+
+
+# --------------------------------------------------------------------------------------------- interpolated path
+
+
+def interpolate_path(c2w: np.ndarray, n_between: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth camera path through poses c2w [N,4,4] (in order): a cubic spline on the centres and spherical
+    linear interpolation (slerp) of the rotations, with ``n_between`` views between consecutive poses (paper Fig. 5:
+    where poses are wrong, the views between frames break).  -> (path [M,4,4], its parameter t [M] in frame units,
+    integers at the input poses)."""
+    from scipy.interpolate import CubicSpline
+    from scipy.spatial.transform import Rotation, Slerp
+
+    c2w = np.asarray(c2w, np.float64)
+    n = len(c2w)
+    if n < 2:
+        raise ValueError("interpolate_path needs at least 2 poses")
+    k = np.arange(n, dtype=np.float64)
+    t = np.linspace(0, n - 1, (n - 1) * (n_between + 1) + 1)
+    C = CubicSpline(k, c2w[:, :3, 3], bc_type="natural")(t) if n > 2 else \
+        (c2w[0, :3, 3] + np.outer(t, c2w[1, :3, 3] - c2w[0, :3, 3]))
+    R = Slerp(k, Rotation.from_matrix(c2w[:, :3, :3]))(t).as_matrix()
+    path = np.repeat(np.eye(4)[None], len(t), 0)
+    path[:, :3, :3], path[:, :3, 3] = R, C
+    return path, t
+
+
+def render_path(opt: Optimiser, path: np.ndarray, K: np.ndarray, size) -> np.ndarray:
+    """Render the finished field along ``path`` [M,4,4] with intrinsics K [3,3].  -> RGB [M,H,W,3] in [0,1]."""
+    W, H = size
+    Kt = torch.as_tensor(np.asarray(K), dtype=torch.float32)
+    out = []
+    with torch.no_grad():
+        for P in path:
+            r = render_image(opt.field, torch.as_tensor(P, dtype=torch.float32), Kt, W, H, opt.box, opt.near, opt.far,
+                             opt.cfg.n_samples, None)
+            out.append(r["rgb"].clamp(0, 1).numpy())
+    return np.stack(out)

@@ -135,3 +135,122 @@ def draw_matches(img1, img2, q, p, conf=None, n: int = 80, seed: int = 0, ax=Non
         ax.plot([q[i, 0] - 0.5, p[i, 0] - 0.5 + w], [q[i, 1] - 0.5, p[i, 1] - 0.5], color=c, lw=0.7)
     ax.set_axis_off()
     return ax
+
+
+# ------------------------------------------------------------------------------------------ evaluation figures
+
+
+def plot_aligned_cameras(est_aligned: np.ndarray, gt: np.ndarray, K, size, path=None, title=None):
+    """Estimated (after alignment, orange) vs ground-truth (blue) frustums with a red line from each true centre to
+    its estimate (the paper's Fig. 1, bottom).  est_aligned, gt [N,4,4]; NaN rows skipped.  -> the Figure."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    ok = np.isfinite(est_aligned.reshape(len(est_aligned), -1)).all(1)
+    fig = plt.figure(figsize=(6, 5.5))
+    ax = fig.add_subplot(projection="3d")
+    plot_cameras_matplotlib({"ground truth": (gt[ok], "tab:blue"), "estimated (aligned)": (est_aligned[ok],
+                                                                                          "tab:orange")},
+                            K, size, ax=ax, title=title)
+    for a, b in zip(gt[ok, :3, 3], est_aligned[ok, :3, 3]):
+        ax.plot(*np.stack([a, b]).T, color="red", lw=1.2)
+    if path:
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+    return fig
+
+
+def plot_per_frame_errors(per_frame: list, path=None, title=None):
+    """Rotation (degrees) and camera-centre error per frame (``eval``'s per_frame records).  -> the Figure."""
+    import matplotlib.pyplot as plt
+
+    names = [r["name"] for r in per_frame]
+    rot = [np.nan if r["rot_err_deg"] is None else r["rot_err_deg"] for r in per_frame]
+    tr = [np.nan if r["trans_err"] is None else r["trans_err"] for r in per_frame]
+    fig, (a, b) = plt.subplots(2, 1, figsize=(7, 4), sharex=True)
+    a.bar(range(len(rot)), rot, color="tab:orange")
+    a.set_ylabel("rotation err. (°)")
+    b.bar(range(len(tr)), tr, color="tab:blue")
+    b.set_ylabel("centre err. (GT units)")
+    b.set_xticks(range(len(names)), names if len(names) <= 16 else [n if k % 4 == 0 else "" for k, n in
+                                                                   enumerate(names)], rotation=60, fontsize=7)
+    if title:
+        a.set_title(title)
+    fig.tight_layout()
+    if path:
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+    return fig
+
+
+def save_gif(frames: np.ndarray, path, fps: int = 8):
+    """Frames [M,H,W,3] in [0,1] -> an animated GIF (Pillow), looping."""
+    from PIL import Image
+
+    ims = [Image.fromarray(np.round(np.clip(f, 0, 1) * 255).astype(np.uint8)) for f in frames]
+    ims[0].save(path, save_all=True, append_images=ims[1:], duration=int(1000 / fps), loop=0)
+    return path
+
+
+def eval_figures(out, scene, report: dict, state: dict | None, n_between: int = 3) -> list:
+    """The evaluation's pictures in OUT/figures: cameras.png (aligned frustums with error lines), errors.png (per
+    frame), renders.png (input | rendered | rendered depth for a few frames), path_strip.png and path.gif (the
+    interpolated-path check).  -> the paths written."""
+    from pathlib import Path
+
+    import torch
+
+    from .ctnerf import align_sim3
+    from .evaluation import interpolate_path, read_estimate, render_path, restore
+
+    out = Path(out)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    written = []
+    est, meta = read_estimate(out, scene.names)
+    ok = np.flatnonzero(np.isfinite(est.reshape(len(est), -1)).all(1))
+    K = scene.Ks[0]
+    if scene.c2w is not None and len(ok) >= 3:
+        fit = [i for i in ok if i in set(meta.get("train", ok))]
+        sim = align_sim3(est[fit], scene.c2w[fit], with_rotation=report.get("align") == "sim3-rot")
+        al = np.full_like(est, np.nan)
+        al[ok] = sim.apply_c2w(est[ok])
+        rot = report.get("rot_err_deg_mean")
+        plot_aligned_cameras(al, scene.c2w, K, scene.size, fig_dir / "cameras.png",
+                             f"{len(ok)}/{len(est)} frames, mean rotation error {rot:.2f}°" if rot is not None else None)
+        plot_per_frame_errors(report["per_frame"], fig_dir / "errors.png")
+        written += [fig_dir / "cameras.png", fig_dir / "errors.png"]
+    if state is None:
+        return written
+    import matplotlib.pyplot as plt
+
+    opt = restore(state, scene.images, scene.Ks)
+    pick = [int(ok[int(round(k))]) for k in np.linspace(0, len(ok) - 1, min(4, len(ok)))]
+    fig, axes = plt.subplots(len(pick), 3, figsize=(7.5, 2.0 * len(pick)), squeeze=False)
+    W, H = scene.size
+    from .ctnerf import render_image
+
+    for row, i in zip(axes, pick):
+        with torch.no_grad():
+            r = render_image(opt.field, torch.as_tensor(est[i], dtype=torch.float32), opt.Ks[i], W, H, opt.box,
+                             opt.near, opt.far, opt.cfg.n_samples, None)
+        show_image(scene.images[i], row[0], f"input {scene.names[i]}")
+        show_image(r["rgb"].clamp(0, 1).numpy(), row[1], "rendered")
+        row[2].imshow(r["depth"].numpy(), cmap="magma")
+        row[2].set_axis_off()
+        row[2].set_title("rendered depth", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(fig_dir / "renders.png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    written.append(fig_dir / "renders.png")
+    train = [i for i in ok if i in set(meta.get("train", ok))]
+    path, t = interpolate_path(est[train], n_between)
+    views = render_path(opt, path, K, scene.size)
+    mid = [k for k in range(len(t)) if t[k] != round(t[k])]  # the views between frames
+    strip = [views[k] for k in mid[:: max(1, len(mid) // 8)][:8]]
+    contact_sheet(np.stack(strip), cols=len(strip), labels=[f"t={t[k]:.2f}" for k in mid[:: max(1, len(mid) // 8)][:8]],
+                  path=fig_dir / "path_strip.png")
+    save_gif(views, fig_dir / "path.gif")
+    written += [fig_dir / "path_strip.png", fig_dir / "path.gif"]
+    plt.close("all")
+    return written

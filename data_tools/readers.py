@@ -135,17 +135,19 @@ def read_transforms_json(path: Path) -> Scene:
     if not isinstance(frames, list) or not all(isinstance(fr, dict) for fr in frames):
         raise SceneError(f"{path}: 'frames' must be a list of objects")
     root = path.parent
-    found, missing = [], 0
+    found, missing = [], []
     for fr in frames:
         if "file_path" not in fr:
             raise SceneError(f"{path}: a frame has no 'file_path'")
         p = _resolve_image(root, fr["file_path"])
         if p is None:
-            missing += 1
+            missing.append(str(fr["file_path"]))
         else:
             found.append((p, fr))
     if missing:
-        warnings.warn(f"{path}: {missing} of {len(frames)} frames skipped (image file missing)", stacklevel=3)
+        more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+        warnings.warn(f"{path}: {len(missing)} of {len(frames)} frames skipped (image file missing: "
+                      f"{', '.join(missing[:3])}{more})", stacklevel=3)
     if not found:
         raise SceneError(f"{path}: none of the {len(frames)} listed image files exists")
     found.sort(key=lambda pf: natural_key(Path(pf[1]["file_path"]).name))

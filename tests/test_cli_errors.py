@@ -32,6 +32,7 @@ CASES = [  # (name, extra arguments, exit code, words the one line must contain)
     ("near 0", ["--set=near=0"], 2, ["near"]),
     ("negative width", ["--width", "-5"], 2, ["width"]),
     ("zero downscale", ["--downscale", "0"], 2, ["downscale"]),
+    ("zero width", ["--width", "0"], 2, ["width must be at least 8 pixels, got 0"]),
     ("missing weights", ["--matcher", "roma"], 2, ["--matcher roma", "romatch"]),
 ]
 

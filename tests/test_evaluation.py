@@ -196,6 +196,19 @@ def test_exports_read_back(run_dir, tmp_path):
     back = read_colmap(tmp_path / "colmap", data / "images")  # our COLMAP reader: w2c quaternions -> c2w
     assert back.names == names and back.size == size
     assert np.abs(back.c2w - c2w).max() <= 1e-9 and np.abs(back.Ks - Ks).max() <= 1e-9
+    try:  # and COLMAP itself reads it (pycolmap, the bench extra)
+        import pycolmap
+    except ImportError:
+        pycolmap = None
+    if pycolmap is not None:
+        rec = pycolmap.Reconstruction(str(tmp_path / "colmap"))
+        assert rec.num_images() == len(names)
+        for im in rec.images.values():
+            k = names.index(im.name.rsplit(".", 1)[0])
+            T = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+            R, t = T.rotation.matrix(), np.asarray(T.translation)
+            assert np.abs(R.T - c2w[k, :3, :3]).max() <= 1e-9 and np.abs(-R.T @ t - c2w[k, :3, 3]).max() <= 1e-9
+            assert np.abs(rec.cameras[im.camera_id].calibration_matrix() - Ks[k]).max() <= 1e-9
     assert main(["export", str(out), "--format", "tum", "--to", str(tmp_path / "tum")]) == 0
     file_interface = pytest.importorskip("evo.tools.file_interface", reason="evo (the dev extra) is not installed")
     traj = file_interface.read_tum_trajectory_file(str(tmp_path / "tum" / "trajectory.tum"))
@@ -214,3 +227,32 @@ def test_table_lists_runs_in_the_paper_layout(run_dir, capsys):
     assert md[0].startswith("| run | registered | ΔR (°) | ΔT (centre)") and md[2].startswith(f"| {out.name} |")
     r = json.loads((out / "eval.json").read_text())
     assert f"{r['rot_err_deg_mean']:.3f}" in md[2] and f"{r['test']['psnr']:.2f}" in md[2]
+
+
+def test_interpolated_path_passes_through_the_poses_and_slerps(gt):
+    """At integer t the path is the input poses; between two poses turned 20 degrees about one axis the middle
+    view is turned 10; every rotation is orthonormal."""
+    from ctnerf_lite.ctnerf import rotation_error_deg
+    from ctnerf_lite.evaluation import interpolate_path
+
+    path, t = interpolate_path(gt[:6], n_between=3)
+    assert len(path) == 5 * 4 + 1 and np.allclose(t[::4], np.arange(6))
+    assert np.abs(path[::4] - gt[:6]).max() <= 1e-9
+    assert np.abs(np.einsum("nji,njk->nik", path[:, :3, :3], path[:, :3, :3]) - np.eye(3)).max() <= 1e-9
+    two = np.repeat(np.eye(4)[None], 2, 0)
+    two[1, :3, :3] = _rot([0, 1, 0], 20.0)
+    two[1, :3, 3] = [1.0, 0, 0]
+    p2, _ = interpolate_path(two, n_between=1)
+    assert abs(rotation_error_deg(p2[1, :3, :3], np.eye(3)) - 10.0) <= 1e-9 and np.allclose(p2[1, :3, 3], [0.5, 0, 0])
+
+
+def test_eval_plots_write_the_figures_headless(run_dir, capsys):
+    from ctnerf_lite.cli import main
+
+    data, out = run_dir
+    assert main(["eval", str(out), str(data), "--plots", "--iters", "0"]) == 0
+    err = capsys.readouterr().err
+    for name in ("cameras.png", "errors.png", "renders.png", "path_strip.png", "path.gif"):
+        f = out / "figures" / name
+        assert f"figure: {f}" in err and f.stat().st_size > 1000
+        assert f.read_bytes()[:4] in (b"\x89PNG", b"GIF8")

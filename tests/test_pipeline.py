@@ -106,10 +106,12 @@ def test_too_few_frames(orbit96):
 
 
 def test_frame_without_correspondences_is_tracked_photometrically(orbit96):
+    """The paper's chain (no deferral): a frame without matches is still tracked, by the photometric loss alone,
+    and the run says so.  (With deferral, the default, it is deferred: test_unregistrable_frame_...)"""
     imgs, _, K, _ = orbit96
     images = imgs[:6].copy()
     images[4] = 0.0  # a black frame: no features at all
-    cfg = get_config("smoke", **TINY, test_every=0)
+    cfg = get_config("smoke", **TINY, test_every=0, defer=False)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         res = run(images, K, cfg, _matcher(images, cfg), progress=False)

@@ -25,7 +25,7 @@ ROWS = [  # (folder name, extra run arguments): the method, then one lever off a
     ("no-window", ["--no-window"]),
     ("no-global", ["--no-global"]),
     ("paper-schedule", ["--paper-schedule"]),
-    ("tracks-ba0.3", ["--set=ba_weight=0.3"]),
+    ("tracks-ba0.3", ["--set=tracks=true", "--set=ba_weight=0.3"]),
     ("cf-nerf", ["--method", "cf-nerf"]),
     ("barf", ["--method", "barf"]),
 ]

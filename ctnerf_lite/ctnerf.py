@@ -1676,22 +1676,24 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
             callback(entry, o)
 
     opt.callback = post_stage
-    if cfg.method == "barf":
-        opt.barf()
-        bar.update(n - bar.n)
-    else:
-        if opt.done_frames == 0:
-            opt.initialise()
-            bar.update(opt.done_frames - bar.n)
-            if checkpoint_fn:
-                checkpoint_fn(opt.state_dict())
-        for i in range(opt.done_frames, n):
-            opt.add_frame(i)
-            bar.update(1)
-            if checkpoint_fn:
-                checkpoint_fn(opt.state_dict())
-        opt.post_optimise()
-    bar.close()
+    try:
+        if cfg.method == "barf":
+            opt.barf()
+            bar.update(n - bar.n)
+        else:
+            if opt.done_frames == 0:
+                opt.initialise()
+                bar.update(opt.done_frames - bar.n)
+                if checkpoint_fn:
+                    checkpoint_fn(opt.state_dict())
+            for i in range(opt.done_frames, n):
+                opt.add_frame(i)
+                bar.update(1)
+                if checkpoint_fn:
+                    checkpoint_fn(opt.state_dict())
+            opt.post_optimise()
+    finally:
+        bar.close()  # ends its line, so an error message that follows starts on its own
     if checkpoint_fn:
         checkpoint_fn(opt.state_dict())
     return opt.result()

@@ -81,7 +81,10 @@ def sift_features(img, upsample_below: int = 480, contrast: float = 0.005, max_k
     if key in _FEATURES:
         return _FEATURES[key]
     s = upsample_factor(a.shape[1], upsample_below)
-    sift = cv2.SIFT_create(nfeatures=max_keypoints if max_keypoints > 0 else 0, contrastThreshold=contrast)
+    # precise upscaling: OpenCV's own 2x first octave otherwise maps index x to 2x + 0.5 (half a pixel), which
+    # biases every keypoint by ~0.25 px (measured: p - 2q = -0.25 px on an exact 2x pair; 0.001 with it)
+    sift = cv2.SIFT_create(nfeatures=max_keypoints if max_keypoints > 0 else 0, contrastThreshold=contrast,
+                           enable_precise_upscale=True)
     kps, desc = sift.detectAndCompute(_gray_u8(a, s), None)
     if desc is None or len(kps) == 0:
         out = (np.zeros((0, 2)), np.zeros((0, 128), np.float32))
@@ -350,7 +353,7 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("CTNERF_CACHE", Path.home() / ".cache" / "ctnerf-lite")) / "matches"
 
 
-CACHE_VERSION = 2  # bump when a matcher's output changes for the same settings
+CACHE_VERSION = 3  # bump when a matcher's output changes for the same settings
 
 
 def cache_key(img1, img2, method: str, kw: dict) -> str:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene import Scene, SceneError, gl_to_cv, llff_to_cv, natural_key, w2c_to_c2w
+from .scene import Scene, SceneError, gl_to_cv, llff_to_cv, natural_key, qvec_to_rotmat, w2c_to_c2w
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".JPEG", ".PNG", ".bmp", ".tif", ".tiff")
 
@@ -205,13 +205,6 @@ def _colmap_K(model: str, prm, src) -> tuple[np.ndarray, np.ndarray]:
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), dist
 
 
-def _qvec_to_R(q) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 def read_colmap_cameras(folder: Path) -> dict:
     """cameras.bin or cameras.txt -> {camera_id: (model, width, height, params)}."""
     cams = {}
@@ -280,7 +273,7 @@ def read_colmap(model_dir: Path, images_dir: Path | None = None) -> Scene:
     Ks = np.stack([cam_K[r[3]][0] for r in present])  # [N,3,3]: one camera per image, shared or not
     dists = np.stack([cam_K[r[3]][1] for r in present])
     images = read_images([images_dir / r[0] for r in present], Ks, dists)
-    c2w = np.stack([w2c_to_c2w(_qvec_to_R(q), t) for _, q, t, _ in present])
+    c2w = np.stack([w2c_to_c2w(qvec_to_rotmat(q), t) for _, q, t, _ in present])
     return Scene(images, Ks, c2w, [Path(r[0]).stem for r in present], [r[0] for r in present],
                  images_dir.parent, None, None, "colmap", {"source": str(model_dir)})
 

@@ -47,6 +47,24 @@ def w2c_to_c2w(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return c2w
 
 
+def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
+    """Rotation [3,3] -> unit quaternion (w, x, y, z), w >= 0 (COLMAP's and TUM's convention), by kornia."""
+    import torch
+    from kornia.geometry.conversions import rotation_matrix_to_quaternion
+
+    q = rotation_matrix_to_quaternion(torch.as_tensor(np.asarray(R, np.float64))).numpy()
+    return -q if q[0] < 0 else q
+
+
+def qvec_to_rotmat(q) -> np.ndarray:
+    """Quaternion (w, x, y, z), normalised first -> rotation [3,3], by kornia."""
+    import torch
+    from kornia.geometry.conversions import quaternion_to_rotation_matrix
+
+    q = np.asarray(q, np.float64)
+    return quaternion_to_rotation_matrix(torch.as_tensor(q / np.linalg.norm(q))).numpy()
+
+
 def natural_key(s: str):
     """Sort key so that 'img2' < 'img10'."""
     return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", s)]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene import cv_to_gl
+from .scene import cv_to_gl, rotmat_to_qvec
 
 
 def save_transforms(path, names, K, c2w, size, *, file_paths=None, depth_paths=None, extra=None) -> Path:
@@ -53,19 +53,6 @@ def _per_frame(K, n: int) -> np.ndarray:
     return Ks
 
 
-def _rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """Rotation [3,3] -> unit quaternion (w, x, y, z) with w >= 0."""
-    R = np.asarray(R, np.float64)
-    K = np.array([
-        [R[0, 0] - R[1, 1] - R[2, 2], 0, 0, 0],
-        [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], 0, 0],
-        [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], 0],
-        [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], R[0, 0] + R[1, 1] + R[2, 2]]]) / 3.0
-    vals, vecs = np.linalg.eigh(K)
-    q = vecs[[3, 0, 1, 2], np.argmax(vals)]
-    return -q if q[0] < 0 else q
-
-
 def save_colmap_text(folder, names, K, c2w, size, file_paths=None) -> Path:
     """Write a COLMAP text model (cameras.txt, images.txt, empty points3D.txt): one PINHOLE camera per distinct
     K (K [3,3] shared or [N,3,3] per frame)."""
@@ -89,7 +76,7 @@ def save_colmap_text(folder, names, K, c2w, size, file_paths=None) -> Path:
     for i, (P, fp) in enumerate(zip(np.asarray(c2w, np.float64), file_paths)):
         R = P[:3, :3].T
         t = -R @ P[:3, 3]
-        q = _rotmat_to_qvec(R)
+        q = rotmat_to_qvec(R)
         lines.append(f"{i + 1} {' '.join(repr(float(v)) for v in q)} {' '.join(repr(float(v)) for v in t)} {cam_of[i]} "
                      f"{Path(fp).name}")
         lines.append("")
@@ -105,7 +92,7 @@ def save_tum(path, c2w, timestamps=None) -> Path:
     ts = np.arange(len(c2w), dtype=float) if timestamps is None else timestamps
     rows = []
     for t, P in zip(ts, c2w):
-        w, x, y, z = _rotmat_to_qvec(P[:3, :3])
+        w, x, y, z = rotmat_to_qvec(P[:3, :3])
         rows.append(" ".join(f"{v:.9f}" for v in (t, *P[:3, 3], x, y, z, w)))
     path.write_text("\n".join(rows) + "\n")
     return path

@@ -96,3 +96,23 @@ def test_identical_frames_warn_of_no_parallax(tmp_path, capsys):
     assert warn and all(x.startswith("warning: copy_") for x in warn), err
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert {w["kind"] for w in rep["warnings"]} == {"no-parallax"}, rep["warnings"]
+
+
+def test_full_disk_while_checkpointing_is_one_line_and_leaves_no_tmp(data, tmp_path, capsys, monkeypatch):
+    """ENOSPC inside torch.save (as a full disk raises it): exit 1, 'no space left', no checkpoint.tmp left."""
+    import errno
+
+    import torch
+
+    real = torch.save
+
+    def full(obj, f, *a, **k):
+        real(obj, f, *a, **k)  # a partial file is on disk, as when the device fills up mid-write
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", full)
+    out = tmp_path / "out"
+    code, err = _run(capsys, data, "--out", out, *FAST)
+    line = [x for x in err.splitlines() if x.startswith("ctnerf-lite: error:")]
+    assert code == 1 and len(line) == 1 and "no space left on the device" in line[0], err
+    assert not list(out.glob("*.tmp"))

@@ -71,6 +71,44 @@ def test_downscale_adjusts_K_exactly():
 # ----------------------------------------------------------------------------- conventions and writers
 
 
+def test_quaternions_against_hand_derived_values_and_scipy():
+    """COLMAP / TUM quaternions (w, x, y, z): 90 deg about z is (cos 45, 0, 0, sin 45) — a conjugated or
+    reordered quaternion fails here — and 200 random rotations agree with scipy both ways."""
+    import cv2
+    from scipy.spatial.transform import Rotation
+
+    from data_tools.scene import qvec_to_rotmat, rotmat_to_qvec
+
+    Rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # x -> y: +90 deg about z
+    h = np.sqrt(0.5)
+    assert np.allclose(rotmat_to_qvec(Rz), [h, 0, 0, h], atol=1e-12)
+    assert np.allclose(qvec_to_rotmat([h, 0, 0, h]), Rz, atol=1e-12)
+    assert np.allclose(rotmat_to_qvec(np.diag([1.0, -1, -1])), [0, 1, 0, 0], atol=1e-12)  # 180 about x
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        R = cv2.Rodrigues(rng.normal(size=3) * 2)[0]
+        x, y, z, w = Rotation.from_matrix(R).as_quat()
+        ref = np.array([w, x, y, z]) * (1 if w >= 0 else -1)
+        assert np.abs(rotmat_to_qvec(R) - ref).max() <= 1e-12
+        assert np.abs(qvec_to_rotmat(ref * 3.0) - R).max() <= 1e-12  # not unit: normalised first
+
+
+def test_opengl_camera_is_read_with_opencv_axes_by_projection():
+    """A Blender / nerfstudio camera (OpenGL axes: x right, y up, looking down -z) at (0, 0, 5) with identity
+    rotation: after gl_to_cv, the origin projects to the principal point, world +x to the right half and world +y
+    (up) to the upper half of the image — an axis flipped in the conversion fails one of these."""
+    from ctnerf_lite.ctnerf import project
+
+    gl = np.eye(4)
+    gl[2, 3] = 5.0
+    cv = torch.as_tensor(gl_to_cv(gl), dtype=torch.float64)
+    K = torch.tensor([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]], dtype=torch.float64)
+    uv, z = project(torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=torch.float64), cv, K)
+    assert torch.allclose(uv[0], torch.tensor([64.0, 48.0], dtype=torch.float64)) and (z > 0).all()
+    assert uv[1, 0] > 64 and abs(uv[1, 1] - 48) < 1e-9  # +x: right
+    assert uv[2, 1] < 48 and abs(uv[2, 0] - 64) < 1e-9  # +y (up): above the centre (v grows downwards)
+
+
 def test_axis_conversions():
     gl = np.eye(4)
     gl[:3, 3] = [1, 2, 3]
@@ -135,11 +173,13 @@ def test_colmap_binary_reader(tmp_path):
     c2w = _random_poses(2, seed=2)
     with open(d / "images.bin", "wb") as f:
         f.write(struct.pack("<Q", 2))
-        from data_tools.writers import _rotmat_to_qvec
+        from scipy.spatial.transform import Rotation  # the fixture's quaternions come from another library
+
         for i, (n, P) in enumerate(zip(names, c2w)):
             R = P[:3, :3].T
             t = -R @ P[:3, 3]
-            f.write(struct.pack("<i7di", i + 1, *_rotmat_to_qvec(R), *t, 1) + f"{n}.png".encode() + b"\x00")
+            x, y, z, w = Rotation.from_matrix(R).as_quat()  # scipy: scalar last
+            f.write(struct.pack("<i7di", i + 1, w, x, y, z, *t, 1) + f"{n}.png".encode() + b"\x00")
             f.write(struct.pack("<Q", 1) + struct.pack("<ddq", 1.0, 2.0, -1))
     s = load_scene(tmp_path)
     assert np.abs(s.c2w - c2w).max() <= 1e-9 and s.K[1, 1] == 51

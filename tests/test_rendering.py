@@ -58,9 +58,16 @@ def test_coarse_to_fine_blocks_fine_detail(kind):
     (rgb.sum() + sigma.sum()).backward()
     if kind == "triplane":
         assert f.planes[-1].grad.abs().max() == 0 and f.planes[0].grad.abs().max() > 0
-    else:  # perturbing x by half the finest period changes nothing at alpha=0 beyond the identity term
-        xe = positional_encoding(x, 10, 0.0)
-        assert torch.equal(xe[:, 3:], torch.zeros_like(xe[:, 3:]))
+    else:  # the MLP itself: its output at alpha=0 is the output of the encoding with every band zeroed
+        assert not torch.allclose(f(x, d, None)[0], rgb)  # alpha changes what the field computes
+        f2 = make_field(get_config("smoke", field=kind))
+        f2.load_state_dict(f.state_dict())
+        bump = x + 1e-3 * torch.randn_like(x)  # a tiny move: bands would change the output, identity barely
+        r0, s0 = f(x, d, 0.0)
+        r1, s1 = f2(bump, d, 0.0)
+        rf0, _ = f(x, d, None)
+        rf1, _ = f2(bump, d, None)
+        assert (r1 - r0).abs().max() < 0.3 * (rf1 - rf0).abs().max()
 
 
 def test_triplane_is_empty_outside_its_box():

@@ -68,23 +68,26 @@ def _image_hash(a: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def sift_features(img, upsample_below: int = 480, contrast: float = 0.005, max_keypoints: int = 4000):
+def sift_features(img, upsample_below: int = 480, contrast: float = 0.005, max_keypoints: int = 4000,
+                  precise_upscale: bool = False):
     """SIFT keypoints and descriptors of one image, computed once and kept in memory.
 
     The image is upsampled (integer factor) when narrower than ``upsample_below``; at most ``max_keypoints``
     (the strongest responses) are kept.  -> kp [K,2] in input pixels (+0.5 centres), desc [K,128] float32.
+    ``precise_upscale``: OpenCV's own 2x first octave by default maps index x to 2x + 0.5, which biases keypoints
+    by ~0.25 px (measured on an exact 2x pair: p - 2q = -0.25 px without our upsampling, -0.06 px with it; 0.001
+    and -0.006 with precise upscaling).  Off by default: on the development suite (quick) it was worse as a whole
+    (mean 1.51 deg vs 1.03, worst 7.3 vs 3.1) though better on some cases; see the issue notes.
     """
     import cv2
 
     a = _to_numpy(img)
-    key = (_image_hash(a), upsample_below, contrast, max_keypoints)
+    key = (_image_hash(a), upsample_below, contrast, max_keypoints, precise_upscale)
     if key in _FEATURES:
         return _FEATURES[key]
     s = upsample_factor(a.shape[1], upsample_below)
-    # precise upscaling: OpenCV's own 2x first octave otherwise maps index x to 2x + 0.5 (half a pixel), which
-    # biases every keypoint by ~0.25 px (measured: p - 2q = -0.25 px on an exact 2x pair; 0.001 with it)
     sift = cv2.SIFT_create(nfeatures=max_keypoints if max_keypoints > 0 else 0, contrastThreshold=contrast,
-                           enable_precise_upscale=True)
+                           enable_precise_upscale=precise_upscale)
     kps, desc = sift.detectAndCompute(_gray_u8(a, s), None)
     if desc is None or len(kps) == 0:
         out = (np.zeros((0, 2)), np.zeros((0, 128), np.float32))
@@ -120,14 +123,17 @@ def match_descriptors(d1: np.ndarray, d2: np.ndarray, ratio: float = 0.8, mutual
 
 
 def match_sift(img1, img2, ratio: float = 0.8, ransac_px: float = 1.0, upsample_below: int = 480,
-               contrast: float = 0.005, mutual: bool = True, max_keypoints: int = 4000, return_index: bool = False):
+               contrast: float = 0.005, mutual: bool = True, max_keypoints: int = 4000, return_index: bool = False,
+               precise_upscale: bool = False):
     """SIFT (once per image) + ratio test + mutual NN + MAGSAC.  -> q [M,2], p [M,2], conf [M] = 1 - d1/d2.
 
-    With ``return_index`` also the keypoint indices (i1 [M], i2 [M]) into each image's ``sift_features``.
+    With ``return_index`` also the keypoint indices (i1 [M], i2 [M]) into each image's ``sift_features``;
+    ``precise_upscale`` as in :func:`sift_features`.
     """
     import cv2
 
-    (k1, d1), (k2, d2) = (sift_features(x, upsample_below, contrast, max_keypoints) for x in (img1, img2))
+    (k1, d1), (k2, d2) = (sift_features(x, upsample_below, contrast, max_keypoints, precise_upscale)
+                          for x in (img1, img2))
     i1, i2, r = match_descriptors(d1, d2, ratio, mutual)
     empty = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
     empty = empty + ((np.zeros(0, int), np.zeros(0, int)) if return_index else ())
@@ -353,7 +359,7 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("CTNERF_CACHE", Path.home() / ".cache" / "ctnerf-lite")) / "matches"
 
 
-CACHE_VERSION = 3  # bump when a matcher's output changes for the same settings
+CACHE_VERSION = 2  # bump when a matcher's output changes for the same settings
 
 
 def cache_key(img1, img2, method: str, kw: dict) -> str:

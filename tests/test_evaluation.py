@@ -54,6 +54,10 @@ def test_added_rotation_noise_is_reported_per_frame(gt):
     r = pose_report(est, gt, [f"f{k}" for k in range(len(gt))], "sim3")
     got = np.array([f["rot_err_deg"] for f in r["per_frame"]])
     assert np.abs(got - ang).max() <= 1e-6 and r["trans_err_mean"] <= 1e-9
+    # BARF's translation error is on t = -R^T C: a turned camera with an exact centre has a non-zero one
+    w2c = np.array([np.linalg.norm(est[k, :3, :3].T @ gt[k, :3, 3] - gt[k, :3, :3].T @ gt[k, :3, 3])
+                    for k in range(len(gt))])
+    assert np.abs(np.array([f["trans_err_w2c"] for f in r["per_frame"]]) - w2c).max() <= 1e-9 and w2c.min() > 0
 
 
 def test_sim3_rot_differs_as_documented(gt):

@@ -36,15 +36,21 @@ def test_matches_within_2px_at_320x240(method):
 @pytest.mark.parametrize("upsample_below", [0, 480])
 def test_sift_keypoints_sit_on_pixel_centres_at_plus_half(upsample_below):
     """The same camera rendered at 160x120 and at 320x240 (K exactly doubled): in continuous coordinates with pixel
-    centres at +0.5 every true match is p = 2 q.  Integer-centre keypoints (a dropped +0.5) give p - 2q = +0.5 px
-    (0.45 measured), OpenCV's default first octave a -0.25 px bias; both fail.  Measured: |median| <= 0.007 px."""
+    centres at +0.5 every true match is p = 2 q.  With OpenCV's precise upscaling (its own octave bias removed)
+    the package's keypoints must show no bias (measured |median| <= 0.007 px); integer-centre keypoints (a
+    dropped +0.5) give +0.45 to +0.5 px and fail.  The default (no precise upscaling) keeps OpenCV's documented
+    bias, measured here too, so a change in it is seen."""
     c2w = trajectory("orbit", 30)
     a = render(intrinsics(160, 120), c2w[3], 160, 120, ss=3)[0]
     b = render(intrinsics(320, 240), c2w[3], 320, 240, ss=3)[0]
-    q, p, _ = match(a, b, "sift", upsample_below=upsample_below)
+    q, p, _ = match(a, b, "sift", upsample_below=upsample_below, precise_upscale=True)
     assert len(q) > 200
     bias = np.median(p - 2 * q, axis=0)
     assert np.abs(bias).max() < 0.05, bias
+    q, p, _ = match(a, b, "sift", upsample_below=upsample_below)  # the default
+    bias = np.median(p - 2 * q, axis=0)
+    expected = -0.25 if upsample_below == 0 else -0.055  # OpenCV's first octave (measured -0.25 / -0.057)
+    assert np.abs(bias - expected).max() < 0.05, bias
 
 
 @pytest.mark.parametrize("method", ["sift", "dense"])

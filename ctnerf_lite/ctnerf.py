@@ -22,7 +22,8 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 
 import numpy as np
 import torch
@@ -209,8 +210,8 @@ def pose_errors(est_c2w, gt_c2w, align: bool | Sim3 = True) -> dict:
     """Pose errors after Sim(3) alignment of camera centres.
 
     Returns per-frame ``rot_deg``, ``trans`` (camera-centre distance, in GT units) and ``trans_w2c`` (BARF's:
-    distance of the world-to-camera translations), their means, ``trans_rel`` (mean centre error / GT trajectory's bounding-box diagonal), the
-    ``extent`` used, and the alignment ``sim3``.
+    distance of the world-to-camera translations), their means, ``trans_rel`` (mean centre error / GT
+    trajectory's bounding-box diagonal), the ``extent`` used, and the alignment ``sim3``.
     """
     est, gt = _np64(est_c2w), _np64(gt_c2w)
     sim = align if isinstance(align, Sim3) else (align_sim3(est, gt) if align else Sim3(1.0, np.eye(3), np.zeros(3)))

@@ -216,8 +216,8 @@ def eval_figures(out, scene, report: dict, state: dict | None, n_between: int = 
         al = np.full_like(est, np.nan)
         al[ok] = sim.apply_c2w(est[ok])
         rot = report.get("rot_err_deg_mean")
-        plot_aligned_cameras(al, scene.c2w, K, scene.size, fig_dir / "cameras.png",
-                             f"{len(ok)}/{len(est)} frames, mean rotation error {rot:.2f}°" if rot is not None else None)
+        title = f"{len(ok)}/{len(est)} frames, mean rotation error {rot:.2f}°" if rot is not None else None
+        plot_aligned_cameras(al, scene.c2w, K, scene.size, fig_dir / "cameras.png", title)
         plot_per_frame_errors(report["per_frame"], fig_dir / "errors.png")
         written += [fig_dir / "cameras.png", fig_dir / "errors.png"]
     if state is None:

@@ -312,14 +312,26 @@ def test_trajectories():
 
 
 def test_depth_is_exact_z(orbit_small):
-    from data_tools.synth import true_matches
-
+    """The rendered depth is the z of the camera frame (not the ray length) at pixel centres +0.5, checked against
+    a closed form independent of the ray caster: where a pixel sees the floor (world z = 0), z = -C_z / (R_z . r)
+    * (r . e_z) for the ray r = K^-1 [u + 0.5, v + 0.5, 1] through the pixel centre.  Ray length instead of z
+    fails by the cosine factor; a half-pixel shift fails on the grazing floor."""
     imgs, deps, K, c2w = orbit_small
-    q = np.array([[10.5, 20.5], [80.5, 60.5], [150.5, 100.5]])
-    _, z, _ = true_matches(q, K, c2w[0], c2w[1])
-    assert np.allclose(z, deps[0][q[:, 1].astype(int), q[:, 0].astype(int)], rtol=1e-6)
-
-
+    H, W = deps.shape[1:]
+    v, u = np.mgrid[0:H, 0:W]
+    r = np.stack([u + 0.5, v + 0.5, np.ones_like(u, float)], -1) @ np.linalg.inv(K).T  # [H,W,3], r_z = 1
+    checked = 0
+    for k in (0, 9, 21):
+        R, C = c2w[k, :3, :3], c2w[k, :3, 3]
+        dz = r @ R[2]  # world z-component of the ray direction r (camera frame), per pixel
+        lam = np.where(dz < -1e-6, -C[2] / np.where(dz < -1e-6, dz, -1), np.inf)  # ray parameter to z = 0
+        z_floor = lam  # r has unit camera z, so the parameter is the camera-frame depth
+        seen = np.abs(deps[k] / z_floor - 1) < 0.05  # the floor is what this pixel sees (no object in front)
+        assert seen.sum() > 300, seen.sum()
+        rel = np.abs(deps[k][seen] / z_floor[seen] - 1)
+        assert np.median(rel) < 1e-5, np.median(rel)  # measured 2e-8; a half-pixel shift 6e-3, ray length 3e-2
+        checked += seen.sum()
+    assert checked > 1500
 def test_synthetic_is_deterministic(tmp_path):
     a = write_synthetic(tmp_path / "a", "free", 3, (40, 30), seed=5)
     b = write_synthetic(tmp_path / "b", "free", 3, (40, 30), seed=5)

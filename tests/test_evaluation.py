@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from ctnerf_lite.ctnerf import Sim3, align_sim3, pose_errors
+from ctnerf_lite.ctnerf import Sim3, pose_errors
 from ctnerf_lite.evaluation import pose_report, read_estimate
 from data_tools.synth import trajectory
 
@@ -71,7 +71,8 @@ def test_sim3_rot_differs_as_documented(gt):
     names = [f"f{k}" for k in range(len(gt))]
     a, b = pose_report(est, gt, names, "sim3"), pose_report(est, gt, names, "sim3-rot")
     assert a["trans_err_mean"] <= 1e-9
-    assert b["rot_err_deg_mean"] < a["rot_err_deg_mean"] - 0.15, (a["rot_err_deg_mean"], b["rot_err_deg_mean"])  # 2.98 -> 2.68
+    # measured 2.98 -> 2.68 deg
+    assert b["rot_err_deg_mean"] < a["rot_err_deg_mean"] - 0.15, (a["rot_err_deg_mean"], b["rot_err_deg_mean"])
     assert b["trans_err_mean"] > 1e-4 * b["extent"]
 
 

@@ -21,7 +21,9 @@ def _accuracy(method, imgs, K, c2w, pairs):
 def test_matches_within_2px_at_160x120(orbit_small, method):
     imgs, _, K, c2w = orbit_small
     frac, per_pair = _accuracy(method, imgs, K, c2w, [(0, 1), (7, 8), (14, 15), (21, 22), (28, 29)])
-    assert frac >= 0.8 and per_pair >= 50, (frac, per_pair)
+    # measured: sift 99.4 % of 347 / pair, dense 95.3 % of 8347; allowed: 3x the measured share of bad matches
+    assert frac >= {"sift": 0.983, "dense": 0.86}[method] and per_pair >= {"sift": 200, "dense": 4000}[method], \
+        (frac, per_pair)
 
 
 @pytest.mark.parametrize("method", ["sift", "dense"])
@@ -30,7 +32,9 @@ def test_matches_within_2px_at_320x240(method):
     c2w = trajectory("orbit", 30)  # the 30-frame orbit (~12 deg steps); render only the frames used
     imgs = {i: render(K, c2w[i], 320, 240, ss=2)[0] for i in (3, 4, 17, 18)}
     frac, per_pair = _accuracy(method, imgs, K, c2w, [(3, 4), (17, 18)])
-    assert frac >= 0.8 and per_pair >= 50, (frac, per_pair)
+    # measured: sift 99.2 % of 1029 / pair, dense 96.1 % of 10000 (the N_m cap)
+    assert frac >= {"sift": 0.977, "dense": 0.88}[method] and per_pair >= {"sift": 500, "dense": 5000}[method], \
+        (frac, per_pair)
 
 
 @pytest.mark.parametrize("upsample_below", [0, 480])

@@ -48,9 +48,10 @@ def test_smoke_recovers_12_frames(orbit96):
     res = run(imgs[:12], K, cfg, _matcher(imgs, cfg), progress=False)
     assert res.c2w.shape == (12, 4, 4) and np.isfinite(res.c2w).all()
     err = pose_errors(res.c2w, c2w[:12])
-    assert err["rot_mean"] <= 5.0 and err["trans_rel"] <= 0.05, (err["rot_mean"], err["trans_rel"])
+    # measured 0.57 deg / 0.21 % (frame 7: 0.52 deg); allowed 3x
+    assert err["rot_mean"] <= 1.7 and err["trans_rel"] <= 0.006, (err["rot_mean"], err["trans_rel"])
     assert 7 in res.test  # the held-out frame got a pose too
-    assert err["rot_deg"][7] <= 5.0
+    assert err["rot_deg"][7] <= 1.6
     stages = [e["stage"] for e in res.log]
     assert stages[0] == "init" and {"track", "window", "global", "post", "track_test"} <= set(stages)
 
@@ -152,9 +153,9 @@ def test_cli_run_contract(tmp_path, capsys):
     out = tmp_path / "out"
     args = ["run", str(data), "--out", str(out), "--preset", "smoke", "--max-frames", "9"]
     # a 64x48 toy run has too few matches to pass the registration check (tested on its own below); the
-    # contract here is the files, so the check is switched off
+    # contract here is the files, so the check (and the deferral that uses it) is switched off
     args += [f"--set={k}={v}" for k, v in TINY.items()] + ["--set=quality_min_matches=0",
-                                                           "--set=quality_max_sampson_px=1e9"]
+                                                           "--set=quality_max_sampson_px=1e9", "--set=defer=false"]
     assert main(args) == 0
     for f in ("transforms.json", "checkpoint.pt", "log.jsonl", "config.json", "metrics.json"):
         assert (out / f).is_file(), f

@@ -40,12 +40,37 @@ def test_positional_encoding():
     assert torch.equal(e0[:, :3], x) and torch.equal(e0[:, 3:], torch.zeros(4, 60))
 
 
+def _pe_reference(x: np.ndarray, L: int) -> np.ndarray:
+    """NeRF's encoding written out: [x, sin(2^0 pi x), cos(2^0 pi x), ..., sin(2^(L-1) pi x), cos(...)]."""
+    out = [x]
+    for k in range(L):
+        out += [np.sin(2.0 ** k * np.pi * x), np.cos(2.0 ** k * np.pi * x)]
+    return np.concatenate(out, -1)
+
+
 def test_mlp_field_is_the_papers():
-    f = MLPField()
+    """The 8x128 MLP against a numpy forward written from the paper's figure (PE L=10 / L=4, ReLU, the encoded
+    input concatenated again before the 5th layer, softplus density, a 128-feature layer, the view-direction
+    branch 128+27 -> 64 -> 3 with a sigmoid), using the module's own weights."""
+    f = MLPField().double()
     assert len(f.layers) == 8 and all(layer.out_features == 128 for layer in f.layers)
     assert f.layers[4].in_features == 128 + 63  # skip connection into the 5th layer
-    rgb, sigma = f(torch.rand(2, 5, 3), torch.randn(2, 5, 3), None)
-    assert rgb.shape == (2, 5, 3) and sigma.shape == (2, 5) and (sigma >= 0).all()
+    x, d = torch.rand(2, 5, 3, dtype=torch.float64) * 2 - 1, torch.nn.functional.normalize(
+        torch.randn(2, 5, 3, dtype=torch.float64), dim=-1)
+    rgb, sigma = f(x, d, None)
+    assert rgb.shape == (2, 5, 3) and sigma.shape == (2, 5)
+    W = {k: v.detach().numpy() for k, v in f.state_dict().items()}
+    lin = lambda h, name: h @ W[f"{name}.weight"].T + W[f"{name}.bias"]  # noqa: E731
+    ex = _pe_reference(x.numpy(), 10)
+    h = ex
+    for i in range(8):
+        if i == 4:
+            h = np.concatenate([h, ex], -1)
+        h = np.maximum(lin(h, f"layers.{i}"), 0)
+    sig = np.log1p(np.exp(lin(h, "sigma")[..., 0]))
+    g = np.concatenate([lin(h, "feat"), _pe_reference(d.numpy(), 4)], -1)
+    col = 1 / (1 + np.exp(-lin(np.maximum(lin(g, "rgb.0"), 0), "rgb.2")))
+    assert np.abs(sigma.detach().numpy() - sig).max() <= 1e-10 and np.abs(rgb.detach().numpy() - col).max() <= 1e-10
 
 
 @pytest.mark.parametrize("kind", ["mlp", "triplane"])

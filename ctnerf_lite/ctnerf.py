@@ -193,6 +193,15 @@ def align_sim3(est_c2w, gt_c2w, with_rotation: bool = False) -> Sim3:
     return Sim3(s, R, my - s * R @ mx)
 
 
+def exact_rotations(c2w: np.ndarray) -> np.ndarray:
+    """c2w [N,4,4] float64 with each rotation replaced by its nearest rotation (SVD): float32 composition leaves
+    ~1e-7 of non-orthogonality, which written files would carry (exports then round-trip only to 1e-7)."""
+    c2w = np.array(c2w, np.float64, copy=True)
+    U, _, Vt = np.linalg.svd(c2w[:, :3, :3])
+    c2w[:, :3, :3] = U @ Vt
+    return c2w
+
+
 def rotation_error_deg(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
     """Geodesic angle between rotations, degrees.  [..., 3, 3] x2 -> [...].
 
@@ -1628,9 +1637,7 @@ class Optimiser:
         return sorted(recs, key=lambda r: r["frame"])
 
     def result(self) -> Result:
-        c2w = self.poses().detach().cpu().double().numpy()
-        U, _, Vt = np.linalg.svd(c2w[:, :3, :3])  # float32 composition leaves ~1e-7 of non-orthogonality:
-        c2w[:, :3, :3] = U @ Vt  # write exact rotations (float64 SVD), so every export round-trips exactly
+        c2w = exact_rotations(self.poses().detach().cpu().double().numpy())  # so every export round-trips
         c2w[sorted(self.deferred)] = np.nan  # no pose: never a guess written as if it were one
         q = self.quality()
         reg = [r["frame"] for r in q if r["registered"]]

@@ -195,11 +195,9 @@ def view_metrics(opt: Optimiser, scene, frames: list, sim: Sim3 | None, test_ini
 
 def checkpoint_poses(state: dict) -> np.ndarray:
     """Every processed frame's pose in a checkpoint, registration check ignored (deferred frames: NaN)."""
-    from .ctnerf import compose_update
+    from .ctnerf import compose_update, exact_rotations
 
-    P = compose_update(state["poses"]["base"], state["poses"]["xi"]).detach().double().numpy()
-    U, _, Vt = np.linalg.svd(P[:, :3, :3])
-    P[:, :3, :3] = U @ Vt
+    P = exact_rotations(compose_update(state["poses"]["base"], state["poses"]["xi"]).detach().double().numpy())
     P[sorted(state.get("deferred", {}))] = np.nan
     return P
 

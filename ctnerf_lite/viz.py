@@ -140,17 +140,20 @@ def draw_matches(img1, img2, q, p, conf=None, n: int = 80, seed: int = 0, ax=Non
 # ------------------------------------------------------------------------------------------ evaluation figures
 
 
-def plot_aligned_cameras(est_aligned: np.ndarray, gt: np.ndarray, K, size, path=None, title=None):
+def plot_aligned_cameras(est_aligned: np.ndarray, gt: np.ndarray, K, size, path=None, title=None, ax=None):
     """Estimated (after alignment, orange) vs ground-truth (blue) frustums with a red line from each true centre to
-    its estimate (the paper's Fig. 1, bottom).  est_aligned, gt [N,4,4]; NaN rows skipped.  -> the Figure."""
+    its estimate (the paper's Fig. 1, bottom).  est_aligned, gt [N,4,4]; NaN rows skipped; ``ax``: a 3D Axes to
+    draw into (default: a new figure).  -> the Figure."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     ok = np.isfinite(est_aligned.reshape(len(est_aligned), -1)).all(1)
-    fig = plt.figure(figsize=(6, 5.5))
-    ax = fig.add_subplot(projection="3d")
+    if ax is None:
+        fig = plt.figure(figsize=(6, 5.5))
+        ax = fig.add_subplot(projection="3d")
+    fig = ax.figure
     plot_cameras_matplotlib({"ground truth": (gt[ok], "tab:blue"), "estimated (aligned)": (est_aligned[ok],
                                                                                           "tab:orange")},
                             K, size, ax=ax, title=title)
@@ -200,8 +203,7 @@ def eval_figures(out, scene, report: dict, state: dict | None, n_between: int = 
 
     import torch
 
-    from .ctnerf import align_sim3
-    from .evaluation import interpolate_path, read_estimate, render_path, restore
+    from .evaluation import interpolate_path, pose_report, read_estimate, render_path, restore
 
     out = Path(out)
     fig_dir = out / "figures"
@@ -211,8 +213,7 @@ def eval_figures(out, scene, report: dict, state: dict | None, n_between: int = 
     ok = np.flatnonzero(np.isfinite(est.reshape(len(est), -1)).all(1))
     K = scene.Ks[0]
     if scene.c2w is not None and len(ok) >= 3:
-        fit = [i for i in ok if i in set(meta.get("train", ok))]
-        sim = align_sim3(est[fit], scene.c2w[fit], with_rotation=report.get("align") == "sim3-rot")
+        sim = pose_report(est, scene.c2w, scene.names, report.get("align") or "sim3", meta.get("train"))["sim3"]
         al = np.full_like(est, np.nan)
         al[ok] = sim.apply_c2w(est[ok])
         rot = report.get("rot_err_deg_mean")

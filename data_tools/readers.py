@@ -74,7 +74,9 @@ def read_images(paths, K=None, dist=None) -> np.ndarray:
             raise SceneError(f"{p}: image size {im.shape[1]}x{im.shape[0]} differs from "
                              f"{first[0][1]}x{first[0][0]} of {first[1]} (mixed image sizes)")
         if dists is not None and np.any(np.abs(dists[k]) > 0):
-            im = cv2.undistort(im, Ks[k], np.ascontiguousarray(dists[k]), newCameraMatrix=Ks[k])
+            Kcv = Ks[k].copy()
+            Kcv[:2, 2] -= 0.5  # OpenCV's pixel centres are at integers; ours (and COLMAP's) at +0.5
+            im = cv2.undistort(im, Kcv, np.ascontiguousarray(dists[k]), newCameraMatrix=Kcv)
         out.append(im)
     return np.stack(out).astype(np.float32)
 

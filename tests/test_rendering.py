@@ -95,10 +95,40 @@ def test_coarse_to_fine_blocks_fine_detail(kind):
         assert (r1 - r0).abs().max() < 0.3 * (rf1 - rf0).abs().max()
 
 
-def test_triplane_is_empty_outside_its_box():
-    f = TriPlaneField((8, 16), 2, 16)
-    _, sigma = f(torch.tensor([[1.5, 0.0, 0.0], [0.0, 0.0, 0.0]]), torch.zeros(2, 3), None)
-    assert sigma[0] == 0 and sigma[1] > 0
+def _bilinear_by_hand(plane: np.ndarray, u: float, v: float) -> np.ndarray:
+    """plane [C, r, r] sampled at normalised (u, v) in [-1, 1] (u along the last axis), pixel centres at
+    (k + 0.5) / r * 2 - 1 (align_corners=False), clamped at the border -> [C]."""
+    r = plane.shape[-1]
+    x = min(max(((u + 1) * r - 1) / 2, 0.0), r - 1.0)
+    y = min(max(((v + 1) * r - 1) / 2, 0.0), r - 1.0)
+    x0, y0 = min(int(np.floor(x)), r - 2), min(int(np.floor(y)), r - 2)
+    fx, fy = x - x0, y - y0
+    return ((1 - fx) * (1 - fy) * plane[:, y0, x0] + fx * (1 - fy) * plane[:, y0, x0 + 1]
+            + (1 - fx) * fy * plane[:, y0 + 1, x0] + fx * fy * plane[:, y0 + 1, x0 + 1])
+
+
+@pytest.mark.parametrize("alpha", [None, 0.5])
+def test_triplane_against_a_hand_written_forward(alpha):
+    """Features = bilinear samples of the xy, xz and yz planes of every level (written out here, not
+    grid_sample), levels >= 1 weighted by the coarse-to-fine window; sigma = softplus(decoder + bias) inside the
+    box and exactly 0 outside.  Catches swapped plane axes, align_corners=True, a missing level weight and
+    density leaking out of the box."""
+    torch.manual_seed(0)
+    f = TriPlaneField((4, 8), 3, 16, init_scale=1.0, density_bias=0.3).double()
+    x = torch.tensor([[0.31, -0.62, 0.05], [-0.97, 0.88, -0.4], [1.0, -1.0, 0.2], [0.2, 0.1, 1.02]],
+                     dtype=torch.float64)
+    feats = f.features(x, alpha).detach().numpy()  # [4, 3 * 3 * 2]
+    w = [1.0, 1.0] if alpha is None else [1.0] + c2f_weights(alpha, 1).tolist()
+    for m, (a, b, c) in enumerate(x.tolist()):
+        hand = np.concatenate([wk * _bilinear_by_hand(P[k].detach().numpy(), u, v)
+                               for wk, P in zip(w, f.planes) for k, (u, v) in enumerate([(a, b), (a, c), (b, c)])])
+        assert np.allclose(feats[m], hand, atol=1e-12), m
+    rgb, sigma = f(x, torch.zeros_like(x), alpha)
+    h = f.decoder(torch.as_tensor(feats))
+    sig_hand = torch.nn.functional.softplus(h @ f.sigma.weight[0] + f.sigma.bias[0] + 0.3)
+    assert torch.allclose(sigma[:3], sig_hand[:3], atol=1e-12) and (sigma[:3] > 0).all()
+    assert sigma[3] == 0  # z = 1.02: outside the box, however dense the planes say it is
+    assert torch.allclose(rgb, torch.sigmoid(f.rgb(h)), atol=1e-12)
 
 
 def test_sample_depths_inverse_depth_spacing():

@@ -169,7 +169,7 @@ def test_eval_json_schema_and_independent_check(run_dir, capsys):
     C = s * est[:, :3, 3] @ R.T + t
     ref = np.linalg.norm(C - scene.c2w[:, :3, 3], axis=1).mean()
     assert abs(r["trans_err_mean"] / ref - 1) <= 1e-3, (r["trans_err_mean"], ref)
-    assert r["depth_rel_err_median"] is not None and r["depth_rel_err_median"] < 0.5
+    assert r["depth_rel_err_median"] is not None and r["depth_rel_err_median"] < 0.15  # measured 0.046
 
 
 def test_test_time_optimisation_improves_test_psnr(run_dir, capsys):

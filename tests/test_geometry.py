@@ -137,8 +137,8 @@ def test_align_sim3_reports_added_noise():
     est[:, :3, 3] = (noisy - t) @ R / s
     err = pose_errors(est, gt)
     expected = sigma * np.sqrt(8 / np.pi)  # mean norm of a 3D Gaussian: ~1.596 sigma
-    assert err["trans_mean"] == pytest.approx(expected, rel=0.15)
-    assert err["rot_mean"] < 0.5  # the alignment's rotation is fitted to noisy centres
+    assert err["trans_mean"] == pytest.approx(expected, rel=0.05)  # measured 0.7 % off
+    assert err["rot_mean"] < 0.25  # the alignment's rotation is fitted to noisy centres: measured 0.09 deg
     assert err["trans_rel"] == pytest.approx(err["trans_mean"] / err["extent"])
 
 

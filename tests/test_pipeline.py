@@ -200,15 +200,16 @@ def test_pose_inits_recover_a_known_pose():
     p_noisy = p + rng.normal(0, 0.2, p.shape)
     p_noisy[bad] += rng.uniform(-30, 30, (bad.sum(), 2))
     est, n_inl = pnp_init(X, p_noisy, K)
-    assert rotation_error_deg(est[:3, :3], c2w[:3, :3]) < 0.2 and np.linalg.norm(est[:3, 3] - c2w[:3, 3]) < 0.02
-    assert n_inl >= 0.6 * len(X)
+    # measured: 0.03 deg, 0.0008, 69.7 % inliers of the 69.3 % true ones
+    assert rotation_error_deg(est[:3, :3], c2w[:3, :3]) < 0.1 and np.linalg.norm(est[:3, 3] - c2w[:3, 3]) < 0.003
+    assert n_inl >= 0.65 * len(X)
     rel, depth, _, X_tri = essential_init(q, p_noisy, K)  # unit baseline: only the direction of translation is known
-    assert rotation_error_deg(rel[:3, :3], c2w[:3, :3]) < 0.2
+    assert rotation_error_deg(rel[:3, :3], c2w[:3, :3]) < 0.3  # measured 0.15 deg
     t = c2w[:3, 3] / np.linalg.norm(c2w[:3, 3])
-    assert np.degrees(np.arccos(np.clip(rel[:3, 3] @ t, -1, 1))) < 2.0
-    assert len(X_tri) >= 0.6 * len(X) and abs(depth * np.linalg.norm(c2w[:3, 3]) - np.median(X[:, 2])) < 0.1
+    assert np.degrees(np.arccos(np.clip(rel[:3, 3] @ t, -1, 1))) < 1.5  # measured 0.49 deg
+    assert len(X_tri) >= 0.65 * len(X) and abs(depth * np.linalg.norm(c2w[:3, 3]) - np.median(X[:, 2])) < 0.08
     C, n_c = centre_given_rotation(X, p_noisy, K, c2w[:3, :3])
-    assert np.linalg.norm(C - c2w[:3, 3]) < 0.02 and n_c >= 0.6 * len(X)
+    assert np.linalg.norm(C - c2w[:3, 3]) < 0.006 and n_c >= 0.65 * len(X)  # measured 0.0021
     assert centre_given_rotation(X[:4], p[:4], K, c2w[:3, :3]) is None  # too few points
 
 

@@ -152,14 +152,12 @@ def match_sift(img1, img2, ratio: float = 0.8, ransac_px: float = 1.0, upsample_
 
 
 def _sampson(F, q, p):
-    """Sampson distance (pixels) of matches to a fundamental matrix.  q, p [M,2] -> [M]."""
-    x1 = np.concatenate([q, np.ones((len(q), 1))], 1)
-    x2 = np.concatenate([p, np.ones((len(p), 1))], 1)
-    Fx1 = x1 @ F.T
-    Ftx2 = x2 @ F
-    num = (x2 * Fx1).sum(1) ** 2
-    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
-    return np.sqrt(num / np.maximum(den, 1e-12))
+    """Sampson distance (pixels) of matches to a fundamental matrix (kornia's).  q, p [M,2] -> [M]."""
+    import torch
+    from kornia.geometry.epipolar import sampson_epipolar_distance
+
+    t = lambda x: torch.from_numpy(np.asarray(x, np.float64))[None]  # noqa: E731
+    return sampson_epipolar_distance(t(q), t(p), t(F), squared=False, eps=1e-12)[0].numpy()
 
 
 def _remap_points(field: np.ndarray, x: np.ndarray, y: np.ndarray, **kw) -> np.ndarray:

@@ -382,18 +382,14 @@ def _smooth(rng, u: np.ndarray, amp: float, n_waves: int = 3) -> np.ndarray:
     return amp * out / n_waves
 
 
-def relative_rotation_deg(c2w_a: np.ndarray, c2w_b: np.ndarray) -> float:
-    """Geodesic angle between two camera rotations, in degrees."""
-    Rr = c2w_a[:3, :3].T @ c2w_b[:3, :3]
-    return math.degrees(math.acos(np.clip((np.trace(Rr) - 1) / 2, -1.0, 1.0)))
-
-
 def trajectory(kind: str, n: int, seed: int = 0, spec: dict | None = None, arc_deg: float = 360.0) -> np.ndarray:
     """Camera path of ``n`` c2w [n,4,4] (OpenCV axes).  kind: orbit | free | forward.
 
     ``spec`` (a variant's :func:`scene_spec`) sets where the cameras look and how far they stay; ``arc_deg``
     is the orbit's span (360: a full circle, n frames 360/n degrees apart).
     """
+    from ctnerf_lite.ctnerf import rotation_error_deg  # the package's one rotation angle (atan2 form)
+
     if n < 2:
         raise ValueError(f"trajectory needs at least 2 frames, got {n}")
     spec = spec or scene_spec()
@@ -417,7 +413,7 @@ def trajectory(kind: str, n: int, seed: int = 0, spec: dict | None = None, arc_d
             roll = _smooth(rng, u, 14.0)
             eyes = np.stack([rad * np.cos(az), rad * np.sin(az), z], 1)
             poses = np.stack([look_at(e, t, r) for e, t, r in zip(eyes, tgt, roll)])
-            rel = [relative_rotation_deg(poses[i], poses[i + 1]) for i in range(n - 1)]
+            rel = rotation_error_deg(poses[:-1, :3, :3], poses[1:, :3, :3])  # [n-1] step angles
             if min(rel) >= 3.0 and max(rel) <= 20.0:
                 return poses
         raise RuntimeError("could not draw a free trajectory within the 3-20 deg step limits")
@@ -489,4 +485,4 @@ def write_synthetic(out, kind: str = "orbit", frames: int = 30, size=(160, 120),
 
 
 __all__ = ["cast", "render", "true_matches", "intrinsics", "look_at", "trajectory", "make_scene", "write_synthetic",
-           "relative_rotation_deg", "value_noise", "fbm", "scene_spec", "VARIANTS", "lighting"]
+           "value_noise", "fbm", "scene_spec", "VARIANTS", "lighting"]

@@ -11,10 +11,11 @@ import pytest
 import torch
 from conftest import shared
 
+from ctnerf_lite.ctnerf import rotation_error_deg
 from data_tools import SceneError, load_scene, save_transforms
 from data_tools.readers import read_colmap_cameras
 from data_tools.scene import gl_to_cv, llff_to_cv, natural_key
-from data_tools.synth import make_scene, relative_rotation_deg, trajectory, write_synthetic
+from data_tools.synth import make_scene, trajectory, write_synthetic
 from data_tools.writers import save_colmap_text, save_tum
 
 # ----------------------------------------------------------------------------- shared sample data
@@ -38,7 +39,7 @@ def test_lego_orbit_cameras_look_at_origin():
 def test_middlebury_temple_ring_rotations():
     s = load_scene(shared("middlebury_templeRing"))
     assert len(s) == 19 and s.size == (640, 480)
-    rel = np.array([relative_rotation_deg(s.c2w[i], s.c2w[i + 1]) for i in range(18)])
+    rel = np.array([rotation_error_deg(s.c2w[i, :3, :3], s.c2w[i + 1, :3, :3]) for i in range(18)])
     assert (np.abs(rel[:17] - 7.66) <= 0.01).all(), rel
     assert abs(rel[17] - 5.00) <= 0.01
 
@@ -288,7 +289,7 @@ def test_synthetic_warp_consistency_orbit(orbit_small):
 
 def test_synthetic_warp_consistency_free_large_rotation(free_small):
     imgs, deps, K, c2w = free_small
-    rel = [relative_rotation_deg(c2w[i], c2w[i + 1]) for i in range(len(c2w) - 1)]
+    rel = [rotation_error_deg(c2w[i, :3, :3], c2w[i + 1, :3, :3]) for i in range(len(c2w) - 1)]
     i = int(np.argmax(np.array(rel) >= 10))
     assert rel[i] >= 10
     assert _warp_median_diff(imgs, deps, K, c2w, i, i + 1) <= 0.03
@@ -300,7 +301,7 @@ def test_trajectories():
     steps = np.diff(np.unwrap(np.radians(yaw)))
     assert np.degrees(np.abs(steps).sum()) > 340  # a full turn (30 x 12 deg, the last step closes it)
     free = trajectory("free", 30, seed=0)
-    rel = [relative_rotation_deg(free[i], free[i + 1]) for i in range(29)]
+    rel = [rotation_error_deg(free[i, :3, :3], free[i + 1, :3, :3]) for i in range(29)]
     assert 3 <= min(rel) and max(rel) <= 20
     fyaw = np.unwrap(np.arctan2(free[:, :3, 2][:, 1], free[:, :3, 2][:, 0]))
     assert np.degrees(fyaw.max() - fyaw.min()) >= 180

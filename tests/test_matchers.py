@@ -1,10 +1,11 @@
 """Correspondences: accuracy against exact matches, the pixel convention, the cache, learned matchers."""
 import numpy as np
 import pytest
+import torch
 
 from ctnerf_lite.ctnerf import select_sparse
 from ctnerf_lite.matchers import MatcherUnavailable, cached_match, match
-from data_tools.synth import intrinsics, render, trajectory, true_matches
+from data_tools.synth import intrinsics, make_scene, render, trajectory, true_matches
 
 
 def _accuracy(method, imgs, K, c2w, pairs):
@@ -103,3 +104,36 @@ def test_learned_matchers_error_clearly_or_work(orbit_small, method, needs):
         return
     pt, _, vis = true_matches(q, K, c2w[0], c2w[1])
     assert (vis & (np.linalg.norm(p - pt, axis=1) <= 2)).mean() >= 0.7
+
+
+@pytest.mark.parametrize("ratio", [0.7, 0.8, 0.95])
+def test_descriptor_matching_equals_kornia(ratio):
+    """Our batched ratio test is kornia's match_snn (same pairs, same ratios) and with the mutual check it is
+    kornia's match_mnn intersected with it, on SIFT descriptors of a real pair of views."""
+    from kornia.feature import match_mnn, match_snn
+
+    from ctnerf_lite.matchers import match_descriptors, sift_features
+
+    imgs, _, _, _ = make_scene("orbit", 6, (160, 120))
+    (_, d1), (_, d2) = sift_features(imgs[0]), sift_features(imgs[1])
+    a, b = torch.tensor(d1), torch.tensor(d2)
+    ratios, idx = match_snn(a, b, ratio)
+    snn = {tuple(x) for x in idx.tolist()}
+    i1, i2, r = match_descriptors(d1, d2, ratio, mutual=False)
+    assert len(snn) > 20 and set(zip(i1.tolist(), i2.tolist())) == snn
+    assert np.allclose(np.sort(r), np.sort(ratios[:, 0].numpy()), atol=1e-6)
+    i1, i2, _ = match_descriptors(d1, d2, ratio, mutual=True)
+    mnn = {tuple(x) for x in match_mnn(a, b)[1].tolist()}
+    assert set(zip(i1.tolist(), i2.tolist())) == mnn & snn
+
+
+def test_dense_matcher_sampson_equals_the_formula():
+    """The dense matcher's epipolar filter (kornia's Sampson distance) against the formula written out."""
+    from ctnerf_lite.matchers import _sampson
+
+    rng = np.random.default_rng(0)
+    F, q, p = rng.normal(size=(3, 3)), rng.uniform(0, 100, (50, 2)), rng.uniform(0, 100, (50, 2))
+    x1, x2 = np.c_[q, np.ones(50)], np.c_[p, np.ones(50)]
+    Fx1, Ftx2 = x1 @ F.T, x2 @ F
+    ref = np.abs((x2 * Fx1).sum(1)) / np.sqrt(Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2)
+    assert np.allclose(_sampson(F, q, p), ref, rtol=1e-10)

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from ctnerf_lite.config import get_config
-from ctnerf_lite.ctnerf import SceneBox, depth_error, fit_field, psnr, render_image, ssim
+from ctnerf_lite.ctnerf import bounds_from_depth, depth_error, fit_field, psnr, render_image, split_frames, ssim
 from data_tools.synth import make_scene
 
 
@@ -24,10 +24,9 @@ def main():
     W, H = map(int, a.size.split("x"))
     imgs, deps, K, c2w = make_scene("orbit", 30, (W, H))
     cfg = get_config(a.preset)
-    train = [i for i in range(30) if i % 8]
-    test = [i for i in range(30) if i % 8 == 0]
+    train, test = split_frames(30, 8)  # the paper's protocol, as the runs use it
     Im, P, Kt = torch.tensor(imgs), torch.tensor(c2w), torch.tensor(K)
-    box, near, far = SceneBox(torch.tensor([0.0, 0.0, 2.5]), 6.5), 1.0, 14.0
+    box, near, far = bounds_from_depth(deps, c2w, K)  # the scene's own extent (its depth is known)
     t0 = time.perf_counter()
     field, _ = fit_field(Im[train], P[train], Kt, cfg, box, near, far, a.iters, lr=1e-2)
     secs = time.perf_counter() - t0

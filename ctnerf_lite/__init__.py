@@ -9,6 +9,7 @@ from .ctnerf import (
     TriPlaneField,
     align_sim3,
     backproject,
+    bounds_from_depth,
     c2f_weights,
     centre_given_rotation,
     compose_update,
@@ -40,6 +41,7 @@ from .ctnerf import (
     select_sparse,
     so3_exp,
     so3_log,
+    split_frames,
     ssim,
 )
 from .matchers import MatcherUnavailable, cached_match, match
@@ -53,5 +55,6 @@ __all__ = [
     "pixel_rays", "pose_errors", "positional_encoding", "project", "psnr", "render_image", "render_rays",
     "reproject", "reprojection_error", "reprojection_loss", "rotation_error_deg", "run", "sample_depths",
     "se3_exp", "select_sparse", "epipolar_error", "sampson_px", "object_bounds",
-    "centre_given_rotation", "so3_exp", "so3_log", "ssim", "MatcherUnavailable", "cached_match", "match",
+    "centre_given_rotation", "bounds_from_depth", "split_frames", "so3_exp", "so3_log", "ssim",
+    "MatcherUnavailable", "cached_match", "match",
 ]

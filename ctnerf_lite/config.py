@@ -147,6 +147,15 @@ class Config:
     quality_max_sampson_px: float = 0.5
     """... and when the median epipolar (Sampson) error of those matches under the final poses is below this (px).
     Frames that fail are left out of transforms.json and listed in report.json with the reason."""
+    mv_check: bool = True
+    """Beyond the paper: judge the frames that pass the pairwise check again as one reconstruction, by multi-view
+    tracks (leave-one-out reprojection; :func:`ctnerf_lite.ctnerf.multiview_check`)."""
+    mv_max_median_px: float = 1.5
+    """... the reconstruction fails when its frames' median leave-one-out reprojection error is above this (px),"""
+    mv_min_inlier_share: float = 0.7
+    """... or when the median share of their track observations within 2 px is below this;"""
+    mv_frame_px: float = 3.0
+    """... and one frame fails alone when its median is above this (px) and above 4x the reconstruction's."""
     defer: bool = True
     """Beyond the paper: check each frame right after tracking (matches, epipolar error); on failure match it
     against every posed frame and track again; still failing, defer it (never chain from a bad pose), retry it
@@ -227,7 +236,8 @@ RANGES = {
     "beta_global": (0, 1 << 30), "beta_post": (0, 1 << 30), "lr_field": (1e-9, 1), "lr_pose": (1e-9, 0.1),
     "lr_field_post": (1e-9, 1), "lr_pose_post": (1e-12, 0.1), "c2f_incremental": (0, 1), "c2f_post": (0, 1),
     "lr_pose_track": (1e-9, 0.1), "min_edge_matches": (0, 1 << 24), "min_loop_matches": (0, 1 << 24),
-    "quality_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF),
+    "quality_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF), "mv_max_median_px": (0, INF),
+    "mv_min_inlier_share": (0, 1), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),
     "warn_min_matches": (0, 1 << 24), "defer_retry_every": (1, 1 << 16), "test_every": (0, 1 << 16),
     "seed": (0, 2**63 - 1), "threads": (0, 1024),

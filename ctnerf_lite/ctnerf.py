@@ -407,6 +407,32 @@ class SceneBox:
         return (x - self.center.to(x)) / self.radius
 
 
+def bounds_from_depth(depths, c2w, K, margin: float = 1.05, step: int = 4):
+    """Scene box, near and far for a scene with known poses and depth (synthetic data, an RGB-D capture).
+
+    depths [N,H,W] z-depth (non-finite or <= 0: no surface), c2w [N,4,4], K [3,3] or [N,3,3].  The box is the
+    cube around the back-projected surface points (every ``step``-th pixel) and the camera centres, grown by
+    ``margin``; near and far bracket the depths (0.9 x the smallest, ``margin`` x the largest).
+    -> (SceneBox, near, far).  Runs from images alone get theirs from the config or :func:`object_bounds`.
+    """
+    depths, c2w = np.asarray(depths, np.float64), np.asarray(c2w, np.float64)
+    Ks = np.broadcast_to(np.asarray(K, np.float64), (len(c2w), 3, 3))
+    pts, zs = [c2w[:, :3, 3]], []
+    for D, P, Kk in zip(depths, c2w, Ks):
+        v, u = np.mgrid[0:D.shape[0]:step, 0:D.shape[1]:step]
+        z = D[v, u]
+        ok = np.isfinite(z) & (z > 0)
+        xn = np.stack([(u[ok] + 0.5 - Kk[0, 2]) / Kk[0, 0], (v[ok] + 0.5 - Kk[1, 2]) / Kk[1, 1], np.ones(ok.sum())], 1)
+        pts.append((xn * z[ok, None]) @ P[:3, :3].T + P[:3, 3])  # [M, 3] world points
+        zs.append(z[ok])
+    pts, zs = np.concatenate(pts), np.concatenate(zs)
+    if not len(zs):
+        raise ValueError("bounds_from_depth: no finite positive depth in any frame")
+    lo, hi = pts.min(0), pts.max(0)
+    box = SceneBox(torch.tensor((lo + hi) / 2, dtype=torch.float32), float(margin * (hi - lo).max() / 2))
+    return box, float(0.9 * zs.min()), float(margin * zs.max())
+
+
 def render_rays(field: nn.Module, o: torch.Tensor, d: torch.Tensor, box: SceneBox, near, far, n_samples: int,
                 alpha=None, stratified: bool = True, white_bg: bool = False, generator=None) -> dict:
     """Render rays o [R,3], d [R,3] (camera-z of d = 1) -> rgb [R,3], depth [R], opacity [R], weights, t."""
@@ -740,6 +766,74 @@ def triangulate_tracks(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fram
     return X.float(), valid
 
 
+def multiview_residuals(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, min_views: int = 3,
+                        inlier_px: float = 2.0) -> dict:
+    """Leave-one-out multi-view residuals: for each frame k of ``frames``, its observations in tracks seen by >=
+    ``min_views`` frames, reprojected from the points triangulated from the *other* frames only.
+
+    A pairwise check (epipolar error) can be passed by poses that are wrong in a way each pair agrees with
+    (repetitive texture, a mirrored object); a point seen by three or more views cannot be placed for all of
+    them at once by such poses.  -> {k: {"mv_obs", "mv_median_px", "mv_inlier_share"}} (share within
+    ``inlier_px``; a frame without such observations gets mv_obs 0).
+    """
+    frames = [int(k) for k in frames]
+    c2w, Ks = c2w.detach().double(), Ks.double()
+    use = torch.isin(tracks.frame, torch.as_tensor(frames, dtype=torch.long))
+    views = torch.zeros(tracks.n, dtype=torch.long).index_add_(0, tracks.track, use.long())  # [n]
+    out = {}
+    for k in frames:
+        X, valid = triangulate_tracks(tracks, c2w, Ks, [f for f in frames if f != k])
+        o = (tracks.frame == k) & valid[tracks.track] & (views[tracks.track] >= min_views)
+        m = int(o.sum())
+        rec = {"mv_obs": m}
+        if m:
+            uv, z = project(X.double()[tracks.track[o]], c2w[k].expand(m, 4, 4), Ks[k].expand(m, 3, 3))
+            r = torch.where(z > 0, (uv - tracks.uv[o].double()).norm(dim=-1), torch.full_like(z, float("inf")))
+            rec.update(mv_median_px=round(float(r.median()), 3), mv_inlier_share=round(float((r < inlier_px)
+                                                                                                .double().mean()), 3))
+        out[k] = rec
+    return out
+
+
+def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
+    """Judge the frames that passed the pairwise check again, as one reconstruction (:func:`multiview_residuals`
+    over tracks of every matched pair among them).
+
+    The reconstruction is *inconsistent* when, over its frames, the median leave-one-out residual exceeds
+    cfg.mv_max_median_px or the median inlier share is below cfg.mv_min_inlier_share: then no frame counts as
+    registered (a wrong reconstruction is reported as failed).  Otherwise a frame fails alone when its residual
+    exceeds both cfg.mv_frame_px and 4x the reconstruction's median.  Frames with fewer than 10 such
+    observations keep their pairwise verdict.  recs: :func:`frame_quality` records (updated and returned).
+    """
+    ok = [r["frame"] for r in recs if r["registered"]]
+    if not cfg.mv_check or len(ok) < 3:
+        return recs
+    edges = [k for k in pairs if k[0] in ok and k[1] in ok]
+    c2w = torch.nan_to_num(c2w.detach().double())
+    mv = multiview_residuals(build_tracks(pairs, edges), c2w, torch.as_tensor(np.asarray(Ks)), ok)
+    judged = [k for k in ok if mv[k]["mv_obs"] >= 10]
+    for r in recs:
+        r.update(mv.get(r["frame"], {}))
+    if len(judged) < 3:
+        return recs
+    med = float(np.median([mv[k]["mv_median_px"] for k in judged]))
+    share = float(np.median([mv[k]["mv_inlier_share"] for k in judged]))
+    for r in recs:
+        if not r["registered"] or r["frame"] not in judged:
+            continue
+        if med > cfg.mv_max_median_px or share < cfg.mv_min_inlier_share:
+            r.update(registered=False, reason=f"the reconstruction is multi-view inconsistent: its frames' tracks "
+                                              f"reproject {med:.2f} px (median; > {cfg.mv_max_median_px}) from points "
+                                              f"triangulated from the other frames, {100 * share:.0f} % within 2 px "
+                                              f"(min {100 * cfg.mv_min_inlier_share:.0f} %)")
+        elif r["mv_median_px"] > max(cfg.mv_frame_px, 4 * med):
+            r.update(registered=False, reason=f"multi-view inconsistent: its tracks reproject "
+                                              f"{r['mv_median_px']:.2f} px (median) from points triangulated from "
+                                              f"the other frames (> {cfg.mv_frame_px} px and 4x the run's "
+                                              f"{med:.2f} px)")
+    return recs
+
+
 def huber(r: torch.Tensor, delta: float) -> torch.Tensor:
     """Huber's robust cost of residual norms r (pixels): r^2 / 2 below delta, delta (r - delta / 2) above."""
     return torch.where(r < delta, 0.5 * r**2, delta * (r - 0.5 * delta))
@@ -1031,10 +1125,11 @@ def chain_warnings(c2w, Ks, pairs: dict, frames: list, min_matches: int = 25, mi
     return out
 
 
-def quality_from_state(state: dict, Ks, max_sampson_px: float = 2.0, min_matches: int = 20) -> list:
+def quality_from_state(state: dict, Ks, max_sampson_px: float = 2.0, min_matches: int = 20, cfg=None) -> list:
     """:func:`frame_quality` of a checkpoint (``Optimiser.state_dict()``): judge a finished or stopped run again.
 
-    Ks [N,3,3] (numpy or tensor).  Every processed frame (training and held-out) is judged.
+    Ks [N,3,3] (numpy or tensor).  Every processed frame (training and held-out) is judged; with ``cfg`` (a
+    Config) also by :func:`multiview_check`.
     """
     P = state["poses"]
     c2w = compose_update(P["base"], P["xi"]).detach()
@@ -1042,6 +1137,8 @@ def quality_from_state(state: dict, Ks, max_sampson_px: float = 2.0, min_matches
     edges = [tuple(e) for e in state["edges"]] + [tuple(e) for e in state.get("test_edges", [])]
     frames = sorted(set(state["active"]) | {b for _, b in state.get("test_edges", [])})
     recs = frame_quality(c2w, Ks, state["pairs"], edges, frames, max_sampson_px, min_matches)
+    if cfg is not None:
+        recs = multiview_check(recs, c2w, Ks, state["pairs"], cfg)
     recs += [{"frame": int(k), "matches": 0, "edges": [], "registered": False,
               "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
     return sorted(recs, key=lambda r: r["frame"])
@@ -1501,6 +1598,30 @@ class Optimiser:
             rec["registered"] = True  # nothing to match at all: the paper's chain goes on from P_{i-1}
         return rec
 
+    # what-if experiments (notebooks 04/05): the same stages on a copy, with other settings
+    def fork(self, **changes) -> "Optimiser":
+        """A deep copy of this optimiser (field, poses, matches, optimiser states) with config fields changed;
+        this one is left untouched."""
+        import copy
+
+        o = copy.deepcopy(self)
+        o.cfg = self.cfg.replace(**changes)
+        return o
+
+    def trace_registration(self, i: int, **changes):
+        """Register frame i on a fork with ``changes`` (deferral off, so the trace always ends), recording P_i when
+        it is started and after every tracking iteration.  -> (the fork, c2w history [iters + 1, 4, 4] float64)."""
+        o = self.fork(**{"defer": False, **changes})
+        hist: list = []
+
+        def record():
+            hist.append(o.poses([i])[0].detach().double().numpy().copy())
+
+        o.callback = lambda entry, _o: record() if entry["stage"] == "start" and entry["frame"] == i else None
+        o.step_callback = lambda stage, frame, *_: record() if stage == "track" and frame == i else None
+        o.register(i)
+        return o, np.stack(hist)
+
     def defer(self, i: int, reason: str):
         """Leave frame i out of the chain for now (its pose is not a start for anyone) and log why."""
         self.deferred[i] = reason
@@ -1631,6 +1752,7 @@ class Optimiser:
                 self.pair(a, b)
         recs = frame_quality(self.poses().detach(), self.Ks, self.pairs, edges, frames,
                              self.cfg.quality_max_sampson_px, self.cfg.quality_min_matches)
+        recs = multiview_check(recs, self.poses().detach(), self.Ks, self.pairs, self.cfg)
         recs += [{"frame": int(k), "matches": int(sum(len(self.pair(a, k)[0]) for a in self.active)), "edges": [],
                   "registered": False, "reason": f"deferred and never registered: {why}"}
                  for k, why in self.deferred.items()]

@@ -215,3 +215,19 @@ def test_rendered_depth_is_z_of_the_first_surface():
     o, d = pixel_rays(uv, torch.eye(4), K)
     r = render_rays(_Wall(), o, d, box, 0.5, 6.0, 256, stratified=False)
     assert torch.allclose(r["depth"], img["depth"][[0, 11, 3], [0, 15, 7]], atol=1e-5)
+
+
+def test_bounds_from_depth_closed_form():
+    """One camera at the origin looking down +z at a wall 2 units away, 40x30 pixels, f = 20: the surface points
+    span x in +-(20 - 0.5) / 20 * 2 and y in +-(15 - 0.5) / 20 * 2 at z = 2 (pixel centres, step 1), with the
+    camera centre the box spans z in [0, 2]; near = 0.9 * 2, far = 1.05 * 2."""
+    from ctnerf_lite.ctnerf import bounds_from_depth
+
+    K = np.array([[20.0, 0, 20], [0, 20.0, 15], [0, 0, 1]])
+    box, near, far = bounds_from_depth(np.full((1, 30, 40), 2.0), np.eye(4)[None], K, step=1)
+    hx, hy = (20 - 0.5) / 20 * 2, (15 - 0.5) / 20 * 2
+    assert np.allclose(box.center.numpy(), [0, 0, 1.0], atol=1e-6)
+    assert box.radius == pytest.approx(1.05 * max(hx, hy, 1.0), rel=1e-6)  # the widest side: x
+    assert near == pytest.approx(1.8) and far == pytest.approx(2.1)
+    with pytest.raises(ValueError, match="no finite positive depth"):
+        bounds_from_depth(np.full((1, 4, 4), np.inf), np.eye(4)[None], K)

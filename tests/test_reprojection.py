@@ -1,7 +1,9 @@
 """Part 3 of the method: M_sparse selection, N_s drawing, the reprojection loss of eq. 9."""
 import numpy as np
+import pytest
 import torch
 
+from ctnerf_lite.config import get_config
 from ctnerf_lite.ctnerf import (
     SceneBox,
     TriPlaneField,
@@ -219,3 +221,62 @@ def test_sparse_ba_recovers_known_poses_and_points_from_noisy_starts():
     assert float(loss) < 1e-7 * before
     assert rot.max() < 1e-3  # measured 2e-4 deg
     assert np.abs(s * P[:, :3, 3] - gt[:, :3, 3]).max() < 2e-5  # measured 4e-6
+
+
+def _chain(scales, n_pts=600, seed=0):
+    """8 cameras 0.3 apart along x looking down +z at points 3-5 deep, each point seen by a run of 3-4
+    consecutive frames (as tracks are), matches only between consecutive frames (exact projections).  Camera k's
+    centre is rebuilt as C_{k-1} + scales[k-1] (C_k - C_{k-1}): each pair's relative pose keeps its direction,
+    so the epipolar geometry of every match stays exact, but with scales != 1 the 3-view points no longer fit
+    (the 'consistent but wrong' reconstruction).  -> (true c2w, estimated c2w, Ks, pairs)."""
+    from ctnerf_lite.ctnerf import project, so3_exp
+
+    n = len(scales) + 1
+    rng = np.random.default_rng(seed)
+    K = torch.tensor([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]], dtype=torch.float64)
+    X = torch.tensor(np.concatenate([rng.uniform(-1.5, 3.6, (n_pts, 1)), rng.uniform(-1.5, 1.5, (n_pts, 1)),
+                                     rng.uniform(3, 5, (n_pts, 1))], 1))
+    first = torch.as_tensor(rng.integers(0, n - 2, n_pts))  # the run of frames that sees each point
+    last = torch.clamp(first + torch.as_tensor(rng.integers(2, 4, n_pts)), max=n - 1)
+    c2w = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    c2w[:, :3, :3] = so3_exp(torch.tensor(rng.normal(0, 0.02, (n, 3))))
+    c2w[:, 0, 3] = torch.arange(n, dtype=torch.float64) * 0.3
+    est = c2w.clone()
+    for k in range(1, n):
+        est[k, :3, 3] = est[k - 1, :3, 3] + scales[k - 1] * (c2w[k, :3, 3] - c2w[k - 1, :3, 3])
+    pairs = {}
+    for k in range(n - 1):
+        sel = (first <= k) & (last >= k + 1)
+        m = int(sel.sum())
+        q, _ = project(X[sel], c2w[k].expand(m, 4, 4), K.expand(m, 3, 3))
+        p, _ = project(X[sel], c2w[k + 1].expand(m, 4, 4), K.expand(m, 3, 3))
+        pairs[(k, k + 1)] = (q.float(), p.float(), torch.ones(m))
+    return c2w, est, K.expand(n, 3, 3).clone(), pairs
+
+
+@pytest.mark.parametrize("case", ["exact", "one frame off", "all off"])
+def test_multiview_check_catches_what_pairwise_epipolar_cannot(case):
+    """Every pair's epipolar error is 0 in all three cases (the pairwise check passes every frame); the
+    leave-one-out multi-view residual passes the exact chain, fails only the last frame when its baseline is
+    doubled, and fails the whole reconstruction when every baseline has its own wrong length."""
+    from ctnerf_lite.ctnerf import frame_quality, multiview_check
+
+    scales = {"exact": [1] * 7, "one frame off": [1] * 6 + [2.0], "all off": [1, 2.0, 0.5, 1.8, 1, 0.4, 2.2]}[case]
+    _, est, Ks, pairs = _chain(scales)
+    cfg = get_config("smoke")
+    recs = frame_quality(est.float(), Ks.float(), pairs, list(pairs), list(range(8)), cfg.quality_max_sampson_px,
+                         cfg.quality_min_matches)
+    assert all(r["registered"] for r in recs) and max(r["sampson_px_median"] for r in recs) < 0.01
+    recs = multiview_check(recs, est, Ks, pairs, cfg)
+    reg = [r["frame"] for r in recs if r["registered"]]
+    if case == "exact":
+        assert reg == list(range(8)) and max(r["mv_median_px"] for r in recs) < 0.05  # pixels kept to 1/64 px
+        assert min(r["mv_inlier_share"] for r in recs) == 1.0
+    elif case == "one frame off":
+        assert reg == list(range(7)), [(r["frame"], r.get("mv_median_px")) for r in recs]
+        assert recs[7]["mv_median_px"] > 3 and recs[7]["reason"].startswith("multi-view inconsistent")
+    else:
+        assert reg == [] and all("reconstruction is multi-view inconsistent" in r["reason"] for r in recs), recs
+    off = get_config("smoke", mv_check=False)
+    assert all(r["registered"] for r in multiview_check(
+        frame_quality(est.float(), Ks.float(), pairs, list(pairs), list(range(8)), 0.5, 50), est, Ks, pairs, off))

@@ -701,19 +701,20 @@ def build_tracks(pairs: dict, edges: list, min_len: int = 2) -> Tracks:
 
 
 def triangulate_tracks(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, max_px: float = 3.0,
-                       min_angle_deg: float = 1.0):
+                       min_angle_deg: float = 1.0, return_inliers: bool = False):
     """Triangulate every track from its observations in the posed ``frames`` (float64, vectorised over tracks).
 
     First from the track's best-conditioned pair (the two rays furthest apart), then, with the observations that
     reproject within ``max_px`` of that point, the point nearest to all their rays (least squares: sum of
     (I - d d^T)).  A track is valid with >= 2 inliers in front of their cameras, spanning >= ``min_angle_deg``;
     an outlier in the best pair makes the track invalid rather than wrong.  c2w [N,4,4], Ks [N,3,3].
-    -> X [n,3] (float32), valid [n] bool.
+    -> X [n,3] (float32), valid [n] bool (and with ``return_inliers`` the inlier observations [O] bool).
     """
     n = tracks.n
     X = torch.zeros(n, 3, dtype=torch.float64)
     if n == 0:
-        return X.float(), torch.zeros(0, dtype=torch.bool)
+        return (X.float(), torch.zeros(0, dtype=torch.bool)) + ((torch.zeros(0, dtype=torch.bool),) if return_inliers
+                                                               else ())
     c2w, Ks = c2w.detach().double(), Ks.double()
     use = torch.isin(tracks.frame, torch.as_tensor(list(frames), dtype=torch.long))
     f, uv, t = tracks.frame, tracks.uv.double(), tracks.track
@@ -763,17 +764,18 @@ def triangulate_tracks(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fram
     spread = torch.full((n,), 1.0, dtype=torch.float64).scatter_reduce(0, t, cosang, "amin")
     angle = 2 * torch.rad2deg(torch.acos(spread.clamp(-1, 1)))
     valid = ok & (cnt >= 2) & (angle >= min_angle_deg) & torch.isfinite(X).all(-1)
-    return X.float(), valid
+    return (X.float(), valid) + ((use,) if return_inliers else ())
 
 
 def multiview_residuals(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, min_views: int = 3,
                         inlier_px: float = 2.0) -> dict:
     """Leave-one-out multi-view residuals: for each frame k of ``frames``, its observations in tracks seen by >=
-    ``min_views`` frames, reprojected from the points triangulated from the *other* frames only.
+    ``min_views`` frames, reprojected from the points triangulated from the *other* frames only
+    (:func:`triangulate_tracks` on the tracks through frame k, its best pair and inliers chosen without k).
 
     A pairwise check (epipolar error) can be passed by poses that are wrong in a way each pair agrees with
-    (repetitive texture, a mirrored object); a point seen by three or more views cannot be placed for all of
-    them at once by such poses.  -> {k: {"mv_obs", "mv_median_px", "mv_inlier_share"}} (share within
+    (repetitive texture, a baseline of the wrong length); a point seen by three or more views cannot be placed
+    for all of them at once by such poses.  -> {k: {"mv_obs", "mv_median_px", "mv_inlier_share"}} (share within
     ``inlier_px``; a frame without such observations gets mv_obs 0).
     """
     frames = [int(k) for k in frames]
@@ -782,15 +784,21 @@ def multiview_residuals(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fra
     views = torch.zeros(tracks.n, dtype=torch.long).index_add_(0, tracks.track, use.long())  # [n]
     out = {}
     for k in frames:
-        X, valid = triangulate_tracks(tracks, c2w, Ks, [f for f in frames if f != k])
-        o = (tracks.frame == k) & valid[tracks.track] & (views[tracks.track] >= min_views)
-        m = int(o.sum())
-        rec = {"mv_obs": m}
-        if m:
-            uv, z = project(X.double()[tracks.track[o]], c2w[k].expand(m, 4, 4), Ks[k].expand(m, 3, 3))
-            r = torch.where(z > 0, (uv - tracks.uv[o].double()).norm(dim=-1), torch.full_like(z, float("inf")))
-            rec.update(mv_median_px=round(float(r.median()), 3), mv_inlier_share=round(float((r < inlier_px)
-                                                                                                .double().mean()), 3))
+        mine = torch.zeros(tracks.n, dtype=torch.bool)
+        mine[tracks.track[tracks.frame == k]] = True
+        mine &= views >= min_views
+        m = mine[tracks.track]  # observations of the tracks through frame k
+        new_id = torch.cumsum(mine.long(), 0) - 1
+        sub = Tracks(tracks.frame[m], tracks.uv[m], new_id[tracks.track[m]], int(mine.sum()))
+        X, valid = triangulate_tracks(sub, c2w, Ks, [j for j in frames if j != k])
+        o = (sub.frame == k) & valid[sub.track]
+        n = int(o.sum())
+        rec = {"mv_obs": n}
+        if n:
+            uv, z = project(X.double()[sub.track[o]], c2w[k].expand(n, 4, 4), Ks[k].expand(n, 3, 3))
+            r = torch.where(z > 0, (uv - sub.uv[o].double()).norm(dim=-1), torch.full_like(z, float("inf")))
+            rec.update(mv_median_px=round(float(r.median()), 3),
+                       mv_inlier_share=round(float((r < inlier_px).double().mean()), 3))
         out[k] = rec
     return out
 

@@ -64,17 +64,17 @@ def test_out_is_a_file_and_unreadable_checkpoint(data, tmp_path, capsys):
 def test_resume_with_other_data_is_refused(data, tmp_path, capsys):
     out = tmp_path / "out"
     code, _ = _run(capsys, data, "--out", out, *FAST, "--set=quality_min_matches=0",
-                   "--set=quality_max_sampson_px=1e9")
+                   "--set=quality_max_sampson_px=1e9", "--set=mv_check=false")
     assert code == 0
     before = (out / "transforms.json").read_text()
     other = write_synthetic(tmp_path / "other", "free", 6, (48, 36), seed=3, ss=1)
     code, err = _run(capsys, other, "--out", out, *FAST, "--resume", "--set=quality_min_matches=0",
-                     "--set=quality_max_sampson_px=1e9")
+                     "--set=quality_max_sampson_px=1e9", "--set=mv_check=false")
     assert code == 2 and "made from other input" in err and "names" not in err.split("(")[0]
     assert "images_sha1" in err
     assert (out / "transforms.json").read_text() == before  # nothing overwritten
     code, err = _run(capsys, data, "--out", out, *FAST, "--resume", "--width", "32",
-                     "--set=quality_min_matches=0", "--set=quality_max_sampson_px=1e9")
+                     "--set=quality_min_matches=0", "--set=quality_max_sampson_px=1e9", "--set=mv_check=false")
     assert code == 2 and "width" in err
     meta = json.loads((out / "transforms.json").read_text())
     assert len(meta["frames"]) == 6

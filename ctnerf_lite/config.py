@@ -69,6 +69,11 @@ class Config:
     """Cap on |p' - p| per match in pixels (0 = the paper's plain L1)."""
     epipolar_weight: float = 3.0
     """Beyond the paper: weight of a Sampson epipolar term on the same matches (depth-free; 0 = off, the paper)."""
+    rot_weight: float = 0.0
+    """Beyond the paper: weight of a relative-rotation term on every edge in the stage (the angle between R_a^T R_b
+    and the edge's essential-matrix rotation, Huber in degrees; every edge every iteration; 0 = off, the paper)."""
+    rot_huber_deg: float = 1.0
+    """Huber threshold of the relative-rotation term, in degrees (an edge further off pulls with constant force)."""
     tracks: bool = False
     """Beyond the paper: chain the matches into multi-view tracks and triangulate them after every frame (for the
     sparse BA and depth-supervision terms below, and a PnP start from triangulated points in track_init='best')."""
@@ -229,7 +234,8 @@ RANGES = {
     "dist_weight": (0, INF), "n_samples": (2, 4096), "near": (1e-6, INF), "far": (1e-6, INF),
     "box_radius": (1e-6, INF), "batch_rays": (1, 1 << 20), "n_m": (1, 1 << 24), "t_m": (0, 1),
     "n_s_total": (1, 1 << 20), "reproj_weight": (0, INF), "reproj_cap": (0, INF), "epipolar_weight": (0, INF),
-"ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
+"rot_weight": (0, INF), "rot_huber_deg": (1e-6, 180),
+    "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
     "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "track_max_px": (1e-3, INF),
     "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "n_init": (2, 1 << 16),
     "n_window": (1, 1 << 16), "beta_init": (0, 1 << 30), "beta_track": (0, 1 << 30), "beta_window": (0, 1 << 30),
@@ -269,11 +275,11 @@ PRESETS: dict[str, Config] = {
 
 
 PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", epipolar_weight=0.0,
-                      reproj_weight=1.0, bounds="fixed", tracks=False, ba_weight=0.0, ds_weight=0.0,
+                      reproj_weight=1.0, bounds="fixed", rot_weight=0.0, tracks=False, ba_weight=0.0, ds_weight=0.0,
                       defer=False)
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
-edges only, tracking from P_{i-1}, the first rotations held at identity, no epipolar term, the configured bounds,
-no tracks / sparse BA / depth supervision, no deferral of failed frames.
+edges only, tracking from P_{i-1}, the first rotations held at identity, no epipolar or relative-rotation term,
+the configured bounds, no tracks / sparse BA / depth supervision, no deferral of failed frames.
 Field-side additions (tri-plane field, distortion loss, matching upsampled below 480 px) stay as the preset has
 them."""
 

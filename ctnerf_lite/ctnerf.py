@@ -638,6 +638,20 @@ def epipolar_error(q: torch.Tensor, p: torch.Tensor, conf: torch.Tensor, c2w1: t
     return (conf * e).mean()
 
 
+def relative_rotation_error(Ra: torch.Tensor, Rb: torch.Tensor, Rab: torch.Tensor, delta_deg: float = 1.0):
+    """Beyond the paper: Huber of the angle (degrees) between the poses' relative rotation R_a^T R_b and the one
+    the edge's matches measured (its essential matrix), per edge -- the term of rotation averaging.
+
+    Ra, Rb, Rab [E,3,3] (c2w rotations; Rab = camera b's axes in camera a's frame) -> [E].  Unlike the epipolar
+    term it cannot be traded for a change of translation, and it costs one 3x3 product per edge, so every edge
+    counts in every iteration.
+    """
+    D = Ra.transpose(-1, -2) @ Rb - Rab
+    chord = torch.sqrt((D**2).sum((-1, -2)) + 1e-12)  # = 2 sqrt(2) sin(theta / 2)
+    theta = torch.rad2deg(2 * torch.asin((chord / (2 * 2**0.5)).clamp(max=1.0)))
+    return huber(theta, delta_deg)
+
+
 # ---------------------------------------------------------------------------------------------
 # 3b  Beyond the paper: multi-view tracks and sparse bundle adjustment (the lesson of SfM)
 # ---------------------------------------------------------------------------------------------
@@ -1186,6 +1200,7 @@ class Optimiser:
         self.edges: list = []  # [(i, j)] used in the reprojection loss
         self.test_edges: list = []  # edges from held-out frames to training frames (test-time posing only)
         self.init_info: dict = {}  # frame -> how its pose was started
+        self.rel_rot: dict = {}  # (a, b) -> the edge's essential-matrix relative rotation [3,3] (or None)
         self.step_callback = None  # step_callback(stage, frame, iteration, photo, reproj, optimiser) per iteration
         self.tracks: Tracks | None = None  # multi-view tracks of the posed frames (sparse BA), rebuilt per frame
         self.points: nn.Parameter | None = None  # [tracks.n, 3] their 3D points, optimised with the poses
@@ -1244,6 +1259,26 @@ class Optimiser:
             elif len(q) >= (self.cfg.min_edge_matches if k in near else self.cfg.min_loop_matches):
                 into.append((k, i))
 
+    def relative_rotation(self, a: int, b: int):
+        """The relative rotation R_a^T R_b that edge (a, b)'s verified matches give (USAC essential matrix, from
+        :func:`essential_init`); None when fewer than cfg.min_edge_matches inliers support one.  Cached."""
+        if (a, b) not in self.rel_rot:
+            q, p, _ = self.pair(a, b)
+            r = essential_init(q.numpy(), p.numpy(), self.Ks_np[a], self.Ks_np[b]) if len(q) >= 8 else None
+            ok = r is not None and r[2] >= max(self.cfg.min_edge_matches, 8)
+            self.rel_rot[(a, b)] = torch.as_tensor(r[0][:3, :3], dtype=torch.float32, device=self.dev) if ok else None
+        return self.rel_rot[(a, b)]
+
+    def rotation_term(self, edges: list) -> torch.Tensor:
+        """cfg.rot_weight x mean :func:`relative_rotation_error` over ``edges`` that have a measured rotation."""
+        have = [(a, b) for a, b in edges if self.relative_rotation(a, b) is not None]
+        if not have:
+            return torch.zeros(())
+        a, b = torch.as_tensor([e[0] for e in have]), torch.as_tensor([e[1] for e in have])
+        Rab = torch.stack([self.rel_rot[e] for e in have])
+        err = relative_rotation_error(self.poses(a)[:, :3, :3], self.poses(b)[:, :3, :3], Rab, self.cfg.rot_huber_deg)
+        return self.cfg.rot_weight * err.mean()
+
     def edges_of(self, i: int, edges=None) -> list:
         """The frames that share an edge with frame i (nearest first)."""
         nb = {a if b == i else b for a, b in (self.edges if edges is None else edges) if i in (a, b)}
@@ -1288,6 +1323,8 @@ class Optimiser:
                 loss = loss + cfg.reproj_weight * l_rp
                 if cfg.epipolar_weight > 0:
                     loss = loss + cfg.epipolar_weight * epipolar_error(q, p, cc, P1, P2, K1, cfg.reproj_cap, K2)
+        if reproj and not photometric_only and cfg.rot_weight > 0 and edges:
+            loss = loss + self.rotation_term(edges)
         if reproj and not photometric_only:
             loss = loss + self.sparse_terms(fs, alpha)
         return loss, float(l_photo.detach()), float(l_rp.detach())

@@ -124,6 +124,65 @@ def test_epipolar_error_without_baseline_is_zero_and_finite():
     assert float(loss) == 0.0 and torch.isfinite(xi.grad).all()
 
 
+@pytest.mark.parametrize("batch", [1, 4])
+def test_relative_rotation_error_is_the_geodesic_angle_with_gradients(batch):
+    """The relative-rotation term (beyond the paper): sqrt(2 x Huber) below the threshold is the geodesic angle
+    of R_a^T R_b against the measured R_ab (compared with rotation_error_deg), linear above it, 0 at the truth
+    with finite gradients, and its gradients agree with finite differences."""
+    from ctnerf_lite.ctnerf import huber, relative_rotation_error, rotation_error_deg, so3_exp
+
+    g = torch.Generator().manual_seed(batch)
+    Ra = so3_exp(0.4 * torch.randn(batch, 3, generator=g, dtype=torch.float64))
+    Rb = so3_exp(0.4 * torch.randn(batch, 3, generator=g, dtype=torch.float64))
+    off = so3_exp(0.05 * torch.randn(batch, 3, generator=g, dtype=torch.float64))
+    Rab = off @ Ra.transpose(-1, -2) @ Rb  # measured: the truth turned by a few degrees
+    ang = rotation_error_deg((Ra.transpose(-1, -2) @ Rb).numpy(), Rab.numpy())
+    assert ang.min() > 0.3
+    e = relative_rotation_error(Ra, Rb, Rab, delta_deg=90.0)
+    np.testing.assert_allclose(np.sqrt(2 * e.numpy()), ang, rtol=1e-6)
+    np.testing.assert_allclose(relative_rotation_error(Ra, Rb, Rab, 0.1).numpy(),
+                               huber(torch.as_tensor(ang), 0.1).numpy(), rtol=1e-6)  # the linear branch
+    w = torch.zeros(batch, 3, dtype=torch.float64, requires_grad=True)
+    exact = relative_rotation_error(Ra, Rb @ so3_exp(w), Ra.transpose(-1, -2) @ Rb, 1.0).sum()
+    exact.backward()
+    assert float(exact.detach()) < 1e-8 and torch.isfinite(w.grad).all()
+    wa = torch.zeros(batch, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: relative_rotation_error(Ra @ so3_exp(x), Rb, Rab, 1.0), (wa,),
+                                    eps=1e-7, atol=1e-5)
+
+
+def test_rotation_term_pins_a_tracked_frame_to_its_measured_relative_rotation(orbit_small):
+    """Optimiser.rotation_term on exact matches: the edge's essential-matrix rotation is the true relative
+    rotation (to 0.1 deg), the term is ~0 at the truth, and minimising it alone turns a frame started 3 deg off
+    back to within 0.1 deg of the truth."""
+    from ctnerf_lite.ctnerf import Optimiser, compose_update, rotation_error_deg
+
+    images, depths, K, c2w = orbit_small
+    rng = np.random.default_rng(0)
+    q = np.stack([rng.uniform(0, 160, 1500), rng.uniform(0, 120, 1500)], 1)
+    p, _, vis = true_matches(q, K, c2w[0], c2w[1])
+    q, p = q[vis].astype(np.float32), p[vis].astype(np.float32)
+    conf = np.ones(len(q), np.float32)
+    cfg = get_config("smoke", rot_weight=1.0)
+    o = Optimiser(images[:2], K, cfg, matcher=lambda i, j: (q, p, conf))
+    truth = np.asarray(c2w[:2], np.float32)
+    R01 = o.relative_rotation(0, 1)
+    assert R01 is not None
+    assert rotation_error_deg(R01.double().numpy(), (truth[0, :3, :3].T @ truth[1, :3, :3])) < 0.1
+    o.poses.set(0, torch.as_tensor(truth[0]))
+    o.poses.set(1, compose_update(torch.as_tensor(truth[1]), torch.tensor([0, 0, 0, 0.03, -0.03, 0.02])))
+    before = rotation_error_deg(o.poses(1).detach().numpy()[:3, :3], truth[1, :3, :3])
+    opt = torch.optim.Adam([o.poses.xi], 3e-3)
+    for _ in range(300):
+        opt.zero_grad()
+        loss = o.rotation_term([(0, 1)])
+        loss.backward()
+        o.poses.xi.grad[0] = 0
+        opt.step()
+    after = rotation_error_deg(o.poses(1).detach().numpy()[:3, :3], truth[1, :3, :3])
+    assert before > 2.5 and after < 0.1
+
+
 # ----------------------------------------------------------------------------- tracks and sparse BA
 
 

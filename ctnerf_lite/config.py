@@ -129,7 +129,8 @@ class Config:
     method: str = "ctnerf"
     """'ctnerf' (the paper), 'barf' (all frames at once from identity) or 'cf-nerf' (incremental, photometric)."""
     use_reproj: bool = True
-    """Use the reprojection loss (False: the --no-reproj ablation)."""
+    """Use the correspondence terms: L_rp and the epipolar / rotation / sparse-BA terms (False: the --no-reproj
+    ablation, photometric loss only)."""
     use_tracking: bool = True
     """Run the tracking stage (False: --no-tracking)."""
     use_window: bool = True

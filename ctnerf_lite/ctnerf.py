@@ -1305,8 +1305,10 @@ class Optimiser:
         l_rp = torch.zeros(())
         fs = set(frames)
         edges = [e for e in (self.edges if edge_set is None else edge_set) if e[0] in fs and e[1] in fs]
-        photometric_only = cfg.method in ("barf", "cf-nerf")  # the baselines' recipes use no correspondences
-        if reproj and cfg.use_reproj and not photometric_only and cfg.reproj_weight > 0 and edges:
+        # the baselines' recipes and the --no-reproj ablation (paper Table 3) use no correspondence term at all
+        photometric_only = cfg.method in ("barf", "cf-nerf") or not cfg.use_reproj
+        rp_on = cfg.reproj_weight > 0  # the paper's L_rp (rendered depth)
+        if reproj and not photometric_only and (rp_on or cfg.epipolar_weight > 0) and edges:
             both = [(a, b) for a, b in edges] + [(b, a) for a, b in edges]  # both directions of each edge
             drawn = draw_correspondences([self.pair(a, b) for a, b in both], cfg.n_s_total, self.gen)
             qs, ps, cs, i1, i2 = [], [], [], [], []
@@ -1318,9 +1320,10 @@ class Optimiser:
                 q, p, cc = torch.cat(qs), torch.cat(ps), torch.cat(cs)
                 j1, j2 = torch.cat(i1), torch.cat(i2)
                 P1, P2, K1, K2 = self.poses(j1), self.poses(j2), self.Ks[j1], self.Ks[j2]
-                l_rp, _, _ = reprojection_loss(self.field, q, p, cc, P1, P2, K1, self.box, self.near, self.far,
-                                               cfg.n_samples, alpha, cfg.reproj_cap, self.gen, K2=K2)
-                loss = loss + cfg.reproj_weight * l_rp
+                if rp_on:
+                    l_rp, _, _ = reprojection_loss(self.field, q, p, cc, P1, P2, K1, self.box, self.near, self.far,
+                                                   cfg.n_samples, alpha, cfg.reproj_cap, self.gen, K2=K2)
+                    loss = loss + cfg.reproj_weight * l_rp
                 if cfg.epipolar_weight > 0:
                     loss = loss + cfg.epipolar_weight * epipolar_error(q, p, cc, P1, P2, K1, cfg.reproj_cap, K2)
         if reproj and not photometric_only and cfg.rot_weight > 0 and edges:

@@ -18,14 +18,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "ctnerf_lite.cli"]
 
-ROWS = [  # (folder name, extra run arguments): the method, then one lever off at a time, then the baselines
+ROWS = [  # (folder name, extra run arguments): the default, one lever off at a time, older choices, the baselines
     ("ctnerf", []),
     ("no-reproj", ["--no-reproj"]),
     ("no-tracking", ["--no-tracking"]),
     ("no-window", ["--no-window"]),
     ("no-global", ["--no-global"]),
     ("paper-schedule", ["--paper-schedule"]),
-    ("tracks-ba0.3", ["--set=tracks=true", "--set=ba_weight=0.3"]),
+    # the default before the tracks' sparse BA: the paper's rendered-depth L_rp (weight 0.3) beside the epipolar term
+    ("rendered-depth", ["--set=tracks=false", "--set=ba_weight=0", "--set=ds_weight=0", "--set=reproj_weight=0.3"]),
     ("cf-nerf", ["--method", "cf-nerf"]),
     ("barf", ["--method", "barf"]),
 ]

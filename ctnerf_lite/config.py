@@ -62,9 +62,10 @@ class Config:
     """t_m: minimum match confidence."""
     n_s_total: int = 256
     """Correspondences drawn per iteration over all pairs in E (N_s = n_s_total / len(E))."""
-    reproj_weight: float = 0.3
-    """Weight of the reprojection loss against the photometric loss (the paper: 1; 0.3 measured best beside the
-    epipolar term, which takes over rotation while this term keeps fixing scale through the rendered depth)."""
+    reproj_weight: float = 0.0
+    """Weight of the paper's reprojection loss L_rp (matches back-projected with the *rendered* depth) against the
+    photometric loss (the paper: 1).  Default 0: on the development suite the field's depth errors made it bias
+    the poses, and the tracks' sparse BA below fixes geometry and scale without it (``--paper-schedule``: 1)."""
     reproj_cap: float = 0.0
     """Cap on |p' - p| per match in pixels (0 = the paper's plain L1)."""
     epipolar_weight: float = 3.0
@@ -74,10 +75,10 @@ class Config:
     and the edge's essential-matrix rotation, Huber in degrees; every edge every iteration; 0 = off, the paper)."""
     rot_huber_deg: float = 1.0
     """Huber threshold of the relative-rotation term, in degrees (an edge further off pulls with constant force)."""
-    tracks: bool = False
+    tracks: bool = True
     """Beyond the paper: chain the matches into multi-view tracks and triangulate them after every frame (for the
     sparse BA and depth-supervision terms below, and a PnP start from triangulated points in track_init='best')."""
-    ba_weight: float = 0.0
+    ba_weight: float = 0.3
     """Beyond the paper: weight of the sparse bundle-adjustment loss (Huber of the reprojection error of multi-view
     tracks' triangulated points, in px; points optimised with the poses; 0 = off, the paper)."""
     ba_huber_px: float = 1.0
@@ -86,9 +87,9 @@ class Config:
     """Track observations drawn per iteration for the sparse BA loss."""
     lr_points: float = 1e-3
     """Learning rate of the tracks' 3D points (Adam; run units, the first median depth is 1)."""
-    ds_weight: float = 0.0
+    ds_weight: float = 0.1
     """Beyond the paper: weight of depth supervision of the field by the tracks' points (relative depth error at
-    track pixels, DS-NeRF style; 0 = off)."""
+    track pixels, DS-NeRF style; 0 = off, the paper)."""
     ds_rays: int = 128
     """Rays per iteration for the depth supervision."""
     track_max_px: float = 3.0

@@ -53,11 +53,13 @@ def test_stage_flags_and_methods(data, tmp_path, capsys):
     loss everywhere, --method barf is one joint stage, cf-nerf has no window BA and no reprojection term."""
     _, base, _ = _run(tmp_path, capsys, data, "base")
     assert {"init", "track", "window", "global", "post"} <= _stages(base)
-    assert any(e["reproj"] > 0 for e in base)
+    # the paper's L_rp is off by default (reproj_weight 0); switched on, it is logged, and --no-reproj zeroes it
+    _, rp, _ = _run(tmp_path, capsys, data, "rp", "--set=reproj_weight=0.3")
+    assert any(e["reproj"] > 0 for e in rp) and all(e["reproj"] == 0 for e in base)
     for flag, gone in (("--no-tracking", "track"), ("--no-window", "window"), ("--no-global", "global")):
         _, log, _ = _run(tmp_path, capsys, data, flag[2:], flag)
         assert gone not in _stages(log) and _stages(log) | {gone} == _stages(base), (flag, _stages(log))
-    _, log, _ = _run(tmp_path, capsys, data, "noreproj", "--no-reproj")
+    _, log, _ = _run(tmp_path, capsys, data, "noreproj", "--no-reproj", "--set=reproj_weight=0.3")
     assert _stages(log) == _stages(base) and all(e["reproj"] == 0 for e in log)
     _, log, tj = _run(tmp_path, capsys, data, "barf", "--method", "barf")
     assert _stages(log) == {"barf"} and tj["ctnerf"]["method"] == "barf"

@@ -218,6 +218,13 @@ def test_best_track_init_runs_and_reports_its_choice(orbit96):
     cfg = get_config("smoke", **TINY, test_every=0, track_init="best")
     res = run(imgs[:6], K, cfg, _matcher(imgs, cfg), progress=False)
     inits = [e["init"] for e in res.log if e["stage"] == "track"]
+    # with the tracks on (the default) PnP on their triangulated points is a third candidate, and each report
+    # names the winner and every candidate's median Sampson error
+    assert len(inits) == 3 and all(s.split()[0] in ("pnp", "essential", "tracks") for s in inits), inits
+    assert all(f"{c} " in s.split("median Sampson px")[1] for s in inits for c in ("pnp", "essential", "tracks"))
+    res = run(imgs[:6], K, cfg.replace(tracks=False, ba_weight=0.0, ds_weight=0.0), _matcher(imgs, cfg),
+              progress=False)
+    inits = [e["init"] for e in res.log if e["stage"] == "track"]
     assert len(inits) == 3 and all(s.split()[0] in ("pnp", "essential") for s in inits), inits
 
 

@@ -1,11 +1,14 @@
 """ctnerf-lite: CT-NeRF, incremental radiance field and camera poses from RGB only."""
 from .config import PAPER_SCHEDULE, PRESETS, Config, default_preset, get_config
 from .ctnerf import (
+    BARF,
+    CFNeRF,
     MLPField,
     Optimiser,
     Result,
     SceneBox,
     Sim3,
+    Stage,
     TriPlaneField,
     align_sim3,
     backproject,
@@ -20,6 +23,7 @@ from .ctnerf import (
     epipolar_error,
     fit_field,
     make_field,
+    make_optimiser,
     object_bounds,
     photometric_loss,
     pixel_grid,
@@ -49,6 +53,7 @@ from .matchers import MatcherUnavailable, cached_match, match
 __version__ = "0.1.0"
 __all__ = [
     "PAPER_SCHEDULE", "PRESETS", "Config", "default_preset", "get_config", "MLPField", "Optimiser", "Result",
+    "Stage", "BARF", "CFNeRF", "make_optimiser",
     "SceneBox", "Sim3",
     "TriPlaneField", "align_sim3", "backproject", "c2f_weights", "compose_update", "composite", "depth_error",
     "distortion_loss", "draw_correspondences", "fit_field", "make_field", "photometric_loss", "pixel_grid",

@@ -1166,12 +1166,50 @@ def quality_from_state(state: dict, Ks, max_sampson_px: float = 2.0, min_matches
     return sorted(recs, key=lambda r: r["frame"])
 
 
+@dataclass
+class Stage:
+    """One stage of the schedule as data: which poses move, which losses count, for how long and how fast.
+    Every stage (the paper's, the held-out frames', the baselines') is one of these, run by
+    :meth:`Optimiser.run_stage`."""
+
+    name: str  # 'init', 'track', 'window', 'global', 'post', 'track_test', 'test_time' or 'barf' (in the log)
+    frame: int  # the frame the stage belongs to (in the log)
+    iters: int  # Adam iterations
+    poses: list  # frames whose poses move (never the gauge frame)
+    frames: list  # frames whose edges enter the correspondence terms (and whose rays L_photo draws by default)
+    field: bool  # whether the field (and the tracks' points) move
+    lr_pose: float  # pose learning rate (constant unless ``decay`` is set)
+    photo_frames: list | None = None  # frames L_photo's rays come from instead of ``frames``
+    fix_rot: tuple = ()  # frames whose rotations stay fixed (the paper's init)
+    alpha: float | None = None  # coarse-to-fine weight, constant over the stage (None: every frequency)
+    ramp: object = None  # u in [0, 1] -> alpha, replacing ``alpha`` (post optimisation's BARF ramp)
+    decay: object = None  # u in [0, 1] -> (field lr, pose lr) (post optimisation's exponential decay)
+    edges: list | None = None  # edges replacing the training ones (a held-out frame's own)
+
+    def describe(self) -> str:
+        """One line: what moves, what the loss covers, how long."""
+        lr = "decaying" if self.decay else f"{self.lr_pose:g}"
+        a = "ramp" if self.ramp else ("all" if self.alpha is None else f"{self.alpha:g}")
+        return (f"{self.name:<10} frame {self.frame:>3}: poses {_span(self.poses)}, field "
+                f"{'trained' if self.field else 'frozen'}, losses over {_span(self.frames)}"
+                f"{f' (rays of {_span(self.photo_frames)})' if self.photo_frames is not None else ''}, "
+                f"{self.iters} its, pose lr {lr}, c2f alpha {a}")
+
+
+def _span(frames) -> str:
+    f = sorted(frames)
+    return "none" if not f else (f"[{f[0]}..{f[-1]}] ({len(f)})" if len(f) > 3 else str(f))
+
+
 class Optimiser:
     """The CT-NeRF schedule over one image sequence (paper §3.3-3.5).
 
     images [N,H,W,3] (training resolution), K [3,3] (shared) or [N,3,3] (per frame), cfg: Config,
-    matcher(i, j) -> (q, p, conf) in training-resolution pixels.  The stages are methods named after the
-    paper's concepts.
+    matcher(i, j) -> (q, p, conf) in training-resolution pixels.  Its state is explicit: ``poses``, the ``field``,
+    the matches (``pairs``) and the ``edges`` between frames, the ``tracks`` and their ``points``, and the frames
+    registered so far (``active``).  The schedule is made of stages named after the paper's concepts, each a
+    :class:`Stage` (``track_stage(i)``, ``window_stage(i)``, ...) run by :meth:`run_stage`; the baselines
+    (:class:`CFNeRF`, :class:`BARF`) are subclasses that change only what differs.
     """
 
     def __init__(self, images, K, cfg, matcher, callback=None, gt_depth=None, names=None):
@@ -1288,49 +1326,55 @@ class Optimiser:
     def alpha_incremental(self):
         return self.cfg.c2f_incremental * self.field.levels
 
-    def losses(self, frames: list, alpha, photo_frames=None, reproj: bool = True, edge_set=None):
-        """L_photo over rays of ``photo_frames`` (default ``frames``) + L_rp over edges inside ``frames``.
+    uses_correspondences = property(lambda self: self.cfg.use_reproj)  # False: photometric only (--no-reproj)
 
-        ``edge_set`` replaces the training edges (held-out frames use their own, which never train the field).
-        """
+    def losses(self, s: Stage, alpha):
+        """One iteration's loss for stage ``s``: L_photo over rays of its frames, plus (when the method uses
+        correspondences) the terms over the edges inside ``s.frames``.  -> (loss, L_photo value, L_rp value)."""
+        l_photo, loss = self.photometric_term(s.frames if s.photo_frames is None else s.photo_frames, alpha)
+        l_rp = torch.zeros(())
+        if self.uses_correspondences:
+            fs = set(s.frames)
+            edges = [e for e in (self.edges if s.edges is None else s.edges) if e[0] in fs and e[1] in fs]
+            loss, l_rp = self.correspondence_terms(loss, edges, alpha)
+            loss = loss + self.sparse_terms(fs, alpha)
+        return loss, float(l_photo.detach()), float(l_rp.detach())
+
+    def photometric_term(self, frames: list, alpha):
+        """L_photo over cfg.batch_rays random pixels of ``frames`` + the field's regularisers.
+        -> (L_photo, L_photo + regularisers)."""
         cfg = self.cfg
-        pf = photo_frames if photo_frames is not None else frames
-        fi, uv, (r, c) = random_pixels(self.N, self.W, self.H, cfg.batch_rays, self.gen, pf)
-        c2w = self.poses(fi)
-        o, d = pixel_rays(uv, c2w, self.Ks[fi])
+        fi, uv, (r, c) = random_pixels(self.N, self.W, self.H, cfg.batch_rays, self.gen, frames)
+        o, d = pixel_rays(uv, self.poses(fi), self.Ks[fi])
         out = render_rays(self.field, o, d, self.box, self.near, self.far, cfg.n_samples, alpha, True, cfg.white_bg,
                           self.gen)
         l_photo = photometric_loss(out["rgb"], self.images[fi, r, c])
-        loss = l_photo + regularisers(self.field, out, self.near, self.far, cfg)
+        return l_photo, l_photo + regularisers(self.field, out, self.near, self.far, cfg)
+
+    def correspondence_terms(self, loss: torch.Tensor, edges: list, alpha):
+        """``loss`` + the paper's L_rp (rendered depth, cfg.reproj_weight) and the epipolar term
+        (cfg.epipolar_weight) over N_s correspondences drawn from both directions of ``edges``, + the
+        relative-rotation term (cfg.rot_weight).  -> (loss, L_rp value)."""
+        cfg = self.cfg
         l_rp = torch.zeros(())
-        fs = set(frames)
-        edges = [e for e in (self.edges if edge_set is None else edge_set) if e[0] in fs and e[1] in fs]
-        # the baselines' recipes and the --no-reproj ablation (paper Table 3) use no correspondence term at all
-        photometric_only = cfg.method in ("barf", "cf-nerf") or not cfg.use_reproj
-        rp_on = cfg.reproj_weight > 0  # the paper's L_rp (rendered depth)
-        if reproj and not photometric_only and (rp_on or cfg.epipolar_weight > 0) and edges:
+        if (cfg.reproj_weight > 0 or cfg.epipolar_weight > 0) and edges:
             both = [(a, b) for a, b in edges] + [(b, a) for a, b in edges]  # both directions of each edge
             drawn = draw_correspondences([self.pair(a, b) for a, b in both], cfg.n_s_total, self.gen)
-            qs, ps, cs, i1, i2 = [], [], [], [], []
-            for (a, b), (q, p, cc) in zip(both, drawn):
-                if len(q):
-                    qs.append(q), ps.append(p), cs.append(cc)
-                    i1.append(torch.full((len(q),), a)), i2.append(torch.full((len(q),), b))
-            if qs:
-                q, p, cc = torch.cat(qs), torch.cat(ps), torch.cat(cs)
-                j1, j2 = torch.cat(i1), torch.cat(i2)
+            kept = [(a, b, q, p, cc) for (a, b), (q, p, cc) in zip(both, drawn) if len(q)]
+            if kept:
+                q, p, cc = (torch.cat([k[n] for k in kept]) for n in (2, 3, 4))
+                j1 = torch.cat([torch.full((len(k[2]),), k[0]) for k in kept])
+                j2 = torch.cat([torch.full((len(k[2]),), k[1]) for k in kept])
                 P1, P2, K1, K2 = self.poses(j1), self.poses(j2), self.Ks[j1], self.Ks[j2]
-                if rp_on:
+                if cfg.reproj_weight > 0:
                     l_rp, _, _ = reprojection_loss(self.field, q, p, cc, P1, P2, K1, self.box, self.near, self.far,
                                                    cfg.n_samples, alpha, cfg.reproj_cap, self.gen, K2=K2)
                     loss = loss + cfg.reproj_weight * l_rp
                 if cfg.epipolar_weight > 0:
                     loss = loss + cfg.epipolar_weight * epipolar_error(q, p, cc, P1, P2, K1, cfg.reproj_cap, K2)
-        if reproj and not photometric_only and cfg.rot_weight > 0 and edges:
+        if cfg.rot_weight > 0 and edges:
             loss = loss + self.rotation_term(edges)
-        if reproj and not photometric_only:
-            loss = loss + self.sparse_terms(fs, alpha)
-        return loss, float(l_photo.detach()), float(l_rp.detach())
+        return loss, l_rp
 
     def sparse_terms(self, frames: set, alpha) -> torch.Tensor:
         """Beyond the paper: sparse BA over track observations in ``frames`` (points and poses; depth-free) and
@@ -1371,63 +1415,73 @@ class Optimiser:
         self.points = nn.Parameter(X[valid].to(self.dev))
         self.points_opt = torch.optim.Adam([self.points], self.cfg.lr_points)
 
-    def _optimise(self, name: str, frame: int, iters: int, pose_frames: list, loss_frames: list, train_field: bool,
-                  lr_pose: float, fix_rot=(), photo_frames=None, alpha=None, lr_decay=None, alpha_ramp=None,
-                  edge_set=None):
-        """Generic stage: Adam on the poses of ``pose_frames`` (frame 0 is the gauge) and, if asked, the field."""
+    # ------------------------------------------------------------------ one stage, given as data
+    gauge_frame = 0  # the frame whose pose never moves (fixes the world frame); BARF has none
+
+    def run_stage(self, s: Stage) -> dict:
+        """Adam on the poses of ``s.poses`` (and the field and points when ``s.field``) for ``s.iters`` iterations
+        of :meth:`losses`.  -> the stage's log entry."""
         t0 = time.perf_counter()
         self.poses.fold()
-        movable = [k for k in pose_frames if k != 0 or self.cfg.method == "barf"]
-        pose_opt = torch.optim.Adam([self.poses.xi], lr_pose) if movable else None
-        mask = torch.zeros(self.N, 6, device=self.dev)
+        movable = [k for k in s.poses if k != self.gauge_frame]
+        pose_opt = torch.optim.Adam([self.poses.xi], s.lr_pose) if movable else None
+        mask = torch.zeros(self.N, 6, device=self.dev)  # which pose coordinates move: [N, 6] (v, w)
         mask[movable] = 1
-        for k in fix_rot:
+        for k in s.fix_rot:
             mask[k, 3:] = 0
         for p in self.field.parameters():
-            p.requires_grad_(train_field)
+            p.requires_grad_(s.field)
         lp = lr = float("nan")
-        for it in range(iters):
-            a = alpha if alpha_ramp is None else alpha_ramp(it / max(iters - 1, 1))
-            if lr_decay is not None:
-                f_lr, p_lr = lr_decay(it / max(iters - 1, 1))
-                for g in self.field_opt.param_groups:
-                    g["lr"] = f_lr
-                if pose_opt:
-                    for g in pose_opt.param_groups:
-                        g["lr"] = p_lr
-            loss, lp, lr = self.losses(loss_frames, a, photo_frames, edge_set=edge_set)
+        for it in range(s.iters):
+            u = it / max(s.iters - 1, 1)  # progress through the stage, for the schedules
+            if s.decay is not None:
+                self._set_lrs(pose_opt, *s.decay(u))
+            loss, lp, lr = self.losses(s, s.alpha if s.ramp is None else s.ramp(u))
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"NaN/inf loss at frame {frame}, stage {name}, iteration {it} "
+                raise FloatingPointError(f"NaN/inf loss at frame {s.frame}, stage {s.name}, iteration {it} "
                                          f"(photometric {lp}, reprojection {lr}); the last checkpoint is intact")
-            if train_field:
-                self.field_opt.zero_grad(set_to_none=True)
-            if pose_opt:
-                pose_opt.zero_grad(set_to_none=True)
-            if self.points is not None:
-                self.points.grad = None
-            loss.backward()
-            if pose_opt:
-                self.poses.xi.grad.mul_(mask)
-                pose_opt.step()
-            if train_field:
-                self.field_opt.step()
-                if self.points_opt is not None and self.points.grad is not None:
-                    self.points_opt.step()  # the points move where the field does (not in tracking)
+            self._step(loss, s.field, pose_opt, mask)
             if self.step_callback:
-                self.step_callback(name, frame, it, lp, lr, self)
+                self.step_callback(s.name, s.frame, it, lp, lr, self)
         for p in self.field.parameters():
             p.requires_grad_(True)
         self.poses.fold()
-        entry = {"frame": frame, "stage": name, "iterations": iters, "photo": lp, "reproj": lr,
-                 "seconds": round(time.perf_counter() - t0, 3)}
-        if name in ("track", "track_test") and frame in self.init_info:
-            entry["init"] = self.init_info[frame]
+        return self._log_stage(s, lp, lr, time.perf_counter() - t0)
+
+    def _set_lrs(self, pose_opt, lr_field: float, lr_pose: float):
+        for g in self.field_opt.param_groups:
+            g["lr"] = lr_field
+        for g in (pose_opt.param_groups if pose_opt else []):
+            g["lr"] = lr_pose
+
+    def _step(self, loss: torch.Tensor, train_field: bool, pose_opt, mask: torch.Tensor):
+        """One gradient step: poses (masked to the stage's coordinates), then the field and the points."""
+        if train_field:
+            self.field_opt.zero_grad(set_to_none=True)
+        if pose_opt:
+            pose_opt.zero_grad(set_to_none=True)
+        if self.points is not None:
+            self.points.grad = None
+        loss.backward()
+        if pose_opt:
+            self.poses.xi.grad.mul_(mask)
+            pose_opt.step()
+        if train_field:
+            self.field_opt.step()
+            if self.points_opt is not None and self.points.grad is not None:
+                self.points_opt.step()  # the points move where the field does (not in tracking)
+
+    def _log_stage(self, s: Stage, photo: float, reproj: float, seconds: float) -> dict:
+        entry = {"frame": s.frame, "stage": s.name, "iterations": s.iters, "photo": photo, "reproj": reproj,
+                 "seconds": round(seconds, 3)}
+        if s.name in ("track", "track_test") and s.frame in self.init_info:
+            entry["init"] = self.init_info[s.frame]
         if self.tracks is not None:
             entry["tracks"] = self.tracks.n
-        if name == "init":
+        if s.name == "init":
             entry["bounds"] = self.init_info.get("bounds", f"fixed: box radius {self.box.radius:.2f}, "
                                                            f"near {self.near:.2f}, far {self.far:.2f}")
-        entry.update(self.depth_diagnostic(frame))
+        entry.update(self.depth_diagnostic(s.frame))
         self.log.append(entry)
         self.stage_count += 1
         if self.callback:
@@ -1490,62 +1544,91 @@ class Optimiser:
             self.add_edges(k)
         self.update_tracks(init)
         self.done_frames = init[-1] + 1
-        self._optimise("init", init[-1], cfg.beta_init, init, init, True, cfg.lr_pose, fix_rot=init,
-                       alpha=self.alpha_incremental())
+        self.run_stage(self.init_stage())
 
     def initial_pose(self, i: int, edges=None) -> torch.Tensor:
         """P_i's start (cfg.track_init): 'previous' = P_{i-1} (paper); 'pnp' = PnP-RANSAC against the rendered depth
-        at matched pixels of earlier frames; 'best' = the PnP pose or the essential-matrix rotation (relative to
-        frame i-1) with its centre from the same 3D points, whichever has the lower epipolar (Sampson) error over
-        all of frame i's matches: the depth-free judge, since PnP on imperfect depth can trade rotation for
-        translation."""
+        at matched pixels of earlier frames; 'best' = the PnP pose, the essential-matrix rotation (relative to the
+        previous frame) with its centre from the same 3D points, or PnP on the tracks' triangulated points, whichever
+        has the lowest epipolar (Sampson) error over all of frame i's matches: the depth-free judge, since PnP on
+        imperfect depth can trade rotation for translation.  How it started is kept in init_info[i]."""
         prev = min((k for k in self.active if k != i), key=lambda k: (abs(k - i), -k))  # nearest posed frame
         start = self.poses([prev])[0].detach()
         if self.cfg.track_init not in ("pnp", "best"):
             self.init_info[i] = "previous"
             return start
         self.init_info[i] = "previous (no matches)"
+        X, p_all, ms = self._rendered_points(i, edges)
+        if X is None:
+            return start
+        cands = self._pnp_start(i, X, p_all, start)
+        if self.cfg.track_init == "best":
+            if ms and ms[0][0] == prev:
+                cands.update(self._essential_start(i, prev, start, X, p_all, ms[0]))
+            if edges is None and i not in self.active:
+                cands.update(self._tracks_start(i, start))
+        return self._pick_start(i, cands, ms, start)
+
+    @torch.no_grad()
+    def _rendered_points(self, i: int, edges=None):
+        """3D points of frame i's matches: each match's pixel in the posed frame, back-projected with the field's
+        rendered depth.  -> (X [M,3], p [M,2] in frame i, [(a, q, p)] per edge) or (None, None, []) without matches."""
         Xs, ps, ms = [], [], []
         for a in self.edges_of(i, edges):
             q, p, _ = self.pair(a, i)
             if len(q) == 0:
                 continue
-            with torch.no_grad():
-                Pa = self.poses([a] * len(q))
-                o, d = pixel_rays(q, Pa, self.Ks[a])
-                z = render_rays(self.field, o, d, self.box, self.near, self.far, self.cfg.n_samples,
-                                self.alpha_incremental(), False)["depth"]
+            o, d = pixel_rays(q, self.poses([a] * len(q)), self.Ks[a])
+            z = render_rays(self.field, o, d, self.box, self.near, self.far, self.cfg.n_samples,
+                            self.alpha_incremental(), False)["depth"]
             Xs.append((o + z[:, None] * d).numpy())
             ps.append(p.numpy())
             ms.append((a, q, p))
         if not Xs:
-            return start
-        X, p_all = np.concatenate(Xs), np.concatenate(ps)
-        cands = {}
-        res = pnp_init(X, p_all, self.Ks_np[i])
+            return None, None, []
+        return np.concatenate(Xs), np.concatenate(ps), ms
+
+    def _pnp_start(self, i: int, X, p, start) -> dict:
+        """PnP-RANSAC of frame i on the rendered-depth points (rejected when it flips > 45 deg from ``start``)."""
+        res = pnp_init(X, p, self.Ks_np[i])
         if res is None:
             self.init_info[i] = f"previous (PnP failed on {len(X)} points)"
         elif rotation_error_deg(res[0][:3, :3], start[:3, :3].numpy()) > 45:  # a flip far from the previous pose
             self.init_info[i] = "previous (PnP implausible)"
         else:
-            cands["pnp"] = (torch.tensor(res[0], dtype=torch.float32), f"{res[1]}/{len(X)} inliers")
-        if self.cfg.track_init == "best" and ms and ms[0][0] == prev:
-            rel = essential_init(ms[0][1].numpy(), ms[0][2].numpy(), self.Ks_np[prev], self.Ks_np[i])  # prev -> i
-            if rel is not None:
-                R = start[:3, :3].double().numpy() @ rel[0][:3, :3]
-                cr = centre_given_rotation(X, p_all, self.Ks_np[i], R)
-                if cr is not None:
-                    c2w = np.eye(4)
-                    c2w[:3, :3], c2w[:3, 3] = R, cr[0]
-                    cands["essential"] = (torch.tensor(c2w, dtype=torch.float32), f"{cr[1]}/{len(X)} inliers")
+            return {"pnp": (torch.tensor(res[0], dtype=torch.float32), f"{res[1]}/{len(X)} inliers")}
+        return {}
+
+    def _essential_start(self, i: int, prev: int, start, X, p, m) -> dict:
+        """The essential-matrix rotation of edge (prev, i) composed onto P_prev, its centre from the 3D points."""
+        rel = essential_init(m[1].numpy(), m[2].numpy(), self.Ks_np[prev], self.Ks_np[i])  # prev -> i
+        if rel is None:
+            return {}
+        R = start[:3, :3].double().numpy() @ rel[0][:3, :3]
+        cr = centre_given_rotation(X, p, self.Ks_np[i], R)
+        if cr is None:
+            return {}
+        c2w = np.eye(4)
+        c2w[:3, :3], c2w[:3, 3] = R, cr[0]
+        return {"essential": (torch.tensor(c2w, dtype=torch.float32), f"{cr[1]}/{len(X)} inliers")}
+
+    def _tracks_start(self, i: int, start) -> dict:
+        """Classical registration: PnP on the tracks' triangulated points seen in frame i (no rendered depth)."""
         T = self.tracks
-        if self.cfg.track_init == "best" and T is not None and T.n and edges is None and i not in self.active:
-            o = torch.nonzero(T.frame == i)[:, 0]
-            if len(o) >= 6:  # classical registration: PnP on the tracks' triangulated points (no rendered depth)
-                Xt = self.points.detach()[T.track[o]].double().cpu().numpy()
-                rt = pnp_init(Xt, T.uv[o].double().numpy(), self.Ks_np[i])
-                if rt is not None and rotation_error_deg(rt[0][:3, :3], start[:3, :3].numpy()) <= 45:
-                    cands["tracks"] = (torch.tensor(rt[0], dtype=torch.float32), f"{rt[1]}/{len(o)} inliers")
+        if T is None or not T.n:
+            return {}
+        o = torch.nonzero(T.frame == i)[:, 0]
+        if len(o) < 6:
+            return {}
+        Xt = self.points.detach()[T.track[o]].double().cpu().numpy()
+        rt = pnp_init(Xt, T.uv[o].double().numpy(), self.Ks_np[i])
+        if rt is None or rotation_error_deg(rt[0][:3, :3], start[:3, :3].numpy()) > 45:
+            return {}
+        return {"tracks": (torch.tensor(rt[0], dtype=torch.float32), f"{rt[1]}/{len(o)} inliers")}
+
+    @torch.no_grad()
+    def _pick_start(self, i: int, cands: dict, ms: list, start) -> torch.Tensor:
+        """The candidate with the lowest median Sampson error over frame i's matches (``start`` if none)."""
         if not cands:
             return start
         if len(cands) == 1:
@@ -1553,32 +1636,51 @@ class Optimiser:
             self.init_info[i] = f"{name} ({info})"
             return c2w
         scores = {}
-        with torch.no_grad():
-            for name, (c2w, _) in cands.items():
-                d = torch.cat([sampson_px(q, p, self.poses([a])[0], c2w, self.Ks[a], self.Ks[i]) for a, q, p in ms])
-                scores[name] = float(d.median())
+        for name, (c2w, _) in cands.items():
+            d = torch.cat([sampson_px(q, p, self.poses([a])[0], c2w, self.Ks[a], self.Ks[i]) for a, q, p in ms])
+            scores[name] = float(d.median())
         name = min(scores, key=scores.get)
         self.init_info[i] = f"{name} ({cands[name][1]}; median Sampson px " + \
             ", ".join(f"{k} {v:.2f}" for k, v in scores.items()) + ")"
         return cands[name][0]
 
-    def track_frame(self, i: int, iters: int | None = None, lr: float | None = None):
-        """Tracking: only P_i moves, the field is frozen; E = {I_prev, I_i}."""
-        cfg = self.cfg
+    # the stages of the schedule, each a Stage (notebook 04 prints them)
+    def init_stage(self) -> Stage:
+        """Init: the first N_init frames' translations and the field; their rotations held fixed."""
+        init = self.active
+        return Stage("init", init[-1], self.cfg.beta_init, init, init, True, self.cfg.lr_pose, fix_rot=tuple(init),
+                     alpha=self.alpha_incremental())
+
+    def track_stage(self, i: int, iters: int | None = None, lr: float | None = None) -> Stage:
+        """Tracking: only P_i moves, the field is frozen; the loss covers frame i's rays and its edges."""
         E = sorted(self.edges_of(i)) + [i]
-        return self._optimise("track", i, cfg.beta_track if iters is None else iters, [i], E, False,
-                              lr or cfg.lr_pose_track, photo_frames=[i], alpha=self.alpha_incremental())
+        return Stage("track", i, self.cfg.beta_track if iters is None else iters, [i], E, False,
+                     lr or self.cfg.lr_pose_track, photo_frames=[i], alpha=self.alpha_incremental())
 
-    def window_ba(self, i: int):
-        """Window BA: the last N_window training poses and the field."""
+    def window_stage(self, i: int) -> Stage:
+        """Window BA: the last N_window registered poses and the field."""
         W = self.active[-self.cfg.n_window:]
-        return self._optimise("window", i, self.cfg.beta_window, W, W, True, self.cfg.lr_pose,
-                              alpha=self.alpha_incremental())
+        return Stage("window", i, self.cfg.beta_window, W, W, True, self.cfg.lr_pose, alpha=self.alpha_incremental())
 
-    def global_ba(self, i: int):
-        """Global BA: every training pose so far and the field."""
-        return self._optimise("global", i, self.cfg.beta_global, self.active, self.active, True, self.cfg.lr_pose,
-                              alpha=self.alpha_incremental())
+    def global_stage(self, i: int) -> Stage:
+        """Global BA: every registered pose so far and the field."""
+        return Stage("global", i, self.cfg.beta_global, list(self.active), list(self.active), True, self.cfg.lr_pose,
+                     alpha=self.alpha_incremental())
+
+    def post_stage(self) -> Stage:
+        """Post optimisation: every registered frame; learning rates decay, coarse-to-fine alpha ramps up (BARF)."""
+        ramp, decay = self.post_schedules(self.alpha_incremental())
+        return Stage("post", self.N - 1, self.cfg.beta_post, list(self.active), list(self.active), True,
+                     self.cfg.lr_pose_post[0], ramp=ramp, decay=decay)
+
+    def track_frame(self, i: int, iters: int | None = None, lr: float | None = None) -> dict:
+        return self.run_stage(self.track_stage(i, iters, lr))
+
+    def window_ba(self, i: int) -> dict:
+        return self.run_stage(self.window_stage(i))
+
+    def global_ba(self, i: int) -> dict:
+        return self.run_stage(self.global_stage(i))
 
     def add_frame(self, i: int):
         """One incremental step for frame i (a held-out frame is only tracked, not trained on)."""
@@ -1590,7 +1692,7 @@ class Optimiser:
         rec = self.register(i)
         if rec["registered"]:
             self.update_tracks(self.active)  # frame i's new tracks join once its pose is tracked
-            if cfg.use_window and cfg.method != "cf-nerf":
+            if cfg.use_window:
                 self.window_ba(i)
             if cfg.use_global:
                 self.global_ba(i)
@@ -1711,15 +1813,15 @@ class Optimiser:
             edges = [e for e in self.test_edges if e[1] == i]
         self.poses.set(i, self.initial_pose(i, edges))
         E = sorted({a for a, _ in edges}) + [i]
-        return self._optimise("track_test", i, 2 * self.cfg.beta_track if iters is None else iters, [i], E, False,
-                              self.cfg.lr_pose_track, photo_frames=[i], edge_set=edges,
-                              alpha=self.alpha_incremental() if alpha == "incremental" else alpha)
+        return self.run_stage(Stage("track_test", i, 2 * self.cfg.beta_track if iters is None else iters, [i], E,
+                                    False, self.cfg.lr_pose_track, photo_frames=[i], edges=edges,
+                                    alpha=self.alpha_incremental() if alpha == "incremental" else alpha))
 
     def test_time_pose(self, i: int, iters: int = 100, lr: float | None = None):
         """Test-time pose optimisation for evaluation (paper supplementary): from its current pose, only P_i moves
         under frame i's photometric loss against the frozen, finished field at full frequency (no matches)."""
-        return self._optimise("test_time", i, iters, [i], [i], False, lr or self.cfg.lr_pose_track,
-                              photo_frames=[i], alpha=None)
+        return self.run_stage(Stage("test_time", i, iters, [i], [i], False, lr or self.cfg.lr_pose_track,
+                                    photo_frames=[i]))
 
     def post_schedules(self, alpha0: float):
         """BARF-style schedules over progress u in [0, 1]: alpha ramps from alpha0 to all levels over
@@ -1738,31 +1840,29 @@ class Optimiser:
         return ramp, decay
 
     def post_optimise(self):
-        """Post optimisation: all training frames; lrs decay exponentially; coarse-to-fine alpha ramps up (BARF)."""
-        cfg = self.cfg
+        """Post optimisation (deferred frames retried first), then the held-out frames posed against the final
+        field."""
         if self.deferred:
             self.retry_deferred()
         self.update_tracks(self.active)
-        ramp, decay = self.post_schedules(self.alpha_incremental())
-        self._optimise("post", self.N - 1, cfg.beta_post, self.active, self.active, True, cfg.lr_pose_post[0],
-                       lr_decay=decay, alpha_ramp=ramp)
+        self.run_stage(self.post_stage())
         for i in self.test:  # test-time pose optimisation against the final field
             self.pose_test_frame(i, alpha=None)
         self.finished = True
 
-    def barf(self):
-        """BARF's recipe in this harness: all training frames at once from identity, photometric only, c2f ramp."""
-        cfg = self.cfg
-        self.active = list(self.train)
-        n = len(self.train)
-        iters = cfg.beta_init + (n - cfg.n_init) * (cfg.beta_track + cfg.beta_window + cfg.beta_global) + cfg.beta_post
-        ramp, decay = self.post_schedules(0.0)
-        self._optimise("barf", self.N - 1, iters, self.train, self.train, True, cfg.lr_pose_post[0], lr_decay=decay,
-                       alpha_ramp=ramp)
-        for i in self.test:
-            self.pose_test_frame(i, alpha=None)
-        self.done_frames = self.N
-        self.finished = True
+    def fit(self, after_frame=None):
+        """The whole schedule from wherever this optimiser stands (a resumed checkpoint goes on): init, then
+        :meth:`add_frame` for each frame, then :meth:`post_optimise`.  ``after_frame()`` runs after init and after
+        every frame (checkpoints, progress)."""
+        if self.done_frames == 0:
+            self.initialise()
+            if after_frame:
+                after_frame()
+        for i in range(self.done_frames, self.N):
+            self.add_frame(i)
+            if after_frame:
+                after_frame()
+        self.post_optimise()
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
@@ -1820,6 +1920,45 @@ class Optimiser:
                       [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], q, warn)
 
 
+# ------------------------------------------------------------------ the baselines, in the same harness
+class CFNeRF(Optimiser):
+    """CF-NeRF's recipe (paper Table 1): incremental like CT-NeRF, photometric loss only, no window BA."""
+
+    uses_correspondences = False
+
+    def window_ba(self, i: int):
+        return None
+
+
+class BARF(Optimiser):
+    """BARF's recipe: every training frame at once from identity, photometric only, the coarse-to-fine ramp over
+    as many iterations as CT-NeRF spends; no frame is the gauge (BARF moves them all)."""
+
+    uses_correspondences = False
+    gauge_frame = None
+
+    def fit(self, after_frame=None):
+        cfg = self.cfg
+        self.active = list(self.train)
+        n = len(self.train)
+        iters = cfg.beta_init + (n - cfg.n_init) * (cfg.beta_track + cfg.beta_window + cfg.beta_global) + cfg.beta_post
+        ramp, decay = self.post_schedules(0.0)
+        self.run_stage(Stage("barf", self.N - 1, iters, self.train, self.train, True, cfg.lr_pose_post[0],
+                             ramp=ramp, decay=decay))
+        for i in self.test:
+            self.pose_test_frame(i, alpha=None)
+        self.done_frames = self.N
+        self.finished = True
+
+
+METHODS = {"ctnerf": Optimiser, "cf-nerf": CFNeRF, "barf": BARF}  # cfg.method -> its optimiser
+
+
+def make_optimiser(images, K, cfg, matcher, **kw) -> Optimiser:
+    """The optimiser of cfg.method (keyword arguments as :class:`Optimiser`)."""
+    return METHODS[cfg.method](images, K, cfg, matcher, **kw)
+
+
 def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint_fn=None, callback=None,
         gt_depth=None, progress: bool = True, names: list | None = None) -> Result:
     """The whole method: init -> for each frame: track -> window BA -> global BA -> post.
@@ -1838,7 +1977,7 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
     if len(train) < cfg.n_init + 1:
         raise ValueError(f"too few frames: {n} given ({len(train)} for training after holding out every "
                          f"{cfg.test_every}th); CT-NeRF needs at least N_init + 1 = {cfg.n_init + 1} training frames")
-    opt = Optimiser(images, K, cfg, matcher, callback, gt_depth, names)
+    opt = make_optimiser(images, K, cfg, matcher, callback=callback, gt_depth=gt_depth, names=names)
     if resume_state is not None:
         opt.load_state_dict(resume_state)
     if opt.finished:
@@ -1853,23 +1992,15 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
         if callback:
             callback(entry, o)
 
+    def after_frame():
+        bar.update(opt.done_frames - bar.n)
+        if checkpoint_fn:
+            checkpoint_fn(opt.state_dict())
+
     opt.callback = post_stage
     try:
-        if cfg.method == "barf":
-            opt.barf()
-            bar.update(n - bar.n)
-        else:
-            if opt.done_frames == 0:
-                opt.initialise()
-                bar.update(opt.done_frames - bar.n)
-                if checkpoint_fn:
-                    checkpoint_fn(opt.state_dict())
-            for i in range(opt.done_frames, n):
-                opt.add_frame(i)
-                bar.update(1)
-                if checkpoint_fn:
-                    checkpoint_fn(opt.state_dict())
-            opt.post_optimise()
+        opt.fit(after_frame)
+        bar.update(n - bar.n)
     finally:
         bar.close()  # ends its line, so an error message that follows starts on its own
     if checkpoint_fn:

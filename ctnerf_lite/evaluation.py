@@ -32,6 +32,7 @@ from .ctnerf import (
     Optimiser,
     Sim3,
     align_sim3,
+    make_optimiser,
     pose_errors,
     psnr,
     render_image,
@@ -138,7 +139,7 @@ def restore(state: dict, images, Ks) -> Optimiser:
     from .config import Config
 
     cfg = Config(**state["config"])
-    opt = Optimiser(images, Ks, cfg, matcher=None)
+    opt = make_optimiser(images, Ks, cfg, matcher=None)
     opt.load_state_dict(state)
     return opt
 

@@ -221,6 +221,8 @@ def cmd_run(a) -> int:
     if a.max_frames:
         full = full.subset(slice(0, a.max_frames))
     scene = full.resized(width=a.width, downscale=None if a.width is not None else a.downscale)
+    if cfg.match_max_width and full.size[0] > max(cfg.match_max_width, scene.size[0]):
+        full = full.resized(width=max(cfg.match_max_width, scene.size[0]))  # HD input: match at a bounded width
     from ctnerf_lite.ctnerf import split_frames
 
     n_train = len(split_frames(len(scene), cfg.test_every)[0])
@@ -259,6 +261,9 @@ def cmd_run(a) -> int:
     print(f"{len(scene)} frames at {scene.size[0]}x{scene.size[1]} (matching at {full.size[0]}x{full.size[1]}"
           f"{f' x{up}' if up > 1 else ''}), preset {cfg.preset}, method {cfg.method}; "
           f"poses in the data are used for evaluation only")
+    if cfg.device == "cpu" and scene.size[0] > 1024:
+        print(f"note: training at {scene.size[0]} px wide on a CPU holds {scene.images.nbytes / 2**30:.1f} GiB of "
+              f"images; the presets are measured at <= 400 px (--width 400)", file=sys.stderr)
     cache = out / "matches"
 
     def matcher(i, j):

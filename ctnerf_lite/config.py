@@ -98,6 +98,9 @@ class Config:
     """Tracks whose rays span less than this angle are not triangulated (no depth from them)."""
     match_upsample_below: int = 480
     """Match at 2x (or more) when the image is narrower than this many pixels."""
+    match_max_width: int = 1024
+    """The CLI matches at the images' own resolution up to this width, and above it at this width (memory and
+    time stay bounded on HD video; 0 = always the own resolution)."""
     # --- the incremental schedule ------------------------------------------------------------
     n_init: int = 3
     """N_init: frames in the initialisation stage."""
@@ -239,7 +242,8 @@ RANGES = {
 "rot_weight": (0, INF), "rot_huber_deg": (1e-6, 180),
     "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
     "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "track_max_px": (1e-3, INF),
-    "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "n_init": (2, 1 << 16),
+    "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "match_max_width": (0, 1 << 16),
+    "n_init": (2, 1 << 16),
     "n_window": (1, 1 << 16), "beta_init": (0, 1 << 30), "beta_track": (0, 1 << 30), "beta_window": (0, 1 << 30),
     "beta_global": (0, 1 << 30), "beta_post": (0, 1 << 30), "lr_field": (1e-9, 1), "lr_pose": (1e-9, 0.1),
     "lr_field_post": (1e-9, 1), "lr_pose_post": (1e-12, 0.1), "c2f_incremental": (0, 1), "c2f_post": (0, 1),

@@ -65,11 +65,12 @@ def read_images(paths, K=None, dist=None) -> np.ndarray:
     n = len(paths)
     Ks = None if K is None else np.broadcast_to(np.asarray(K, np.float64), (n, 3, 3))
     dists = None if dist is None else np.broadcast_to(np.asarray(dist, np.float64), (n, 4))
-    out, first = [], None
+    out, first = None, None  # filled in place: one copy of the images in memory, never three
     for k, p in enumerate(paths):
         im = read_image(p)
         if first is None:
             first = (im.shape, p)
+            out = np.empty((n, *im.shape), np.float32)  # [N,H,W,3]
         elif im.shape != first[0]:
             raise SceneError(f"{p}: image size {im.shape[1]}x{im.shape[0]} differs from "
                              f"{first[0][1]}x{first[0][0]} of {first[1]} (mixed image sizes)")
@@ -77,8 +78,8 @@ def read_images(paths, K=None, dist=None) -> np.ndarray:
             Kcv = Ks[k].copy()
             Kcv[:2, 2] -= 0.5  # OpenCV's pixel centres are at integers; ours (and COLMAP's) at +0.5
             im = cv2.undistort(im, Kcv, np.ascontiguousarray(dists[k]), newCameraMatrix=Kcv)
-        out.append(im)
-    return np.stack(out).astype(np.float32)
+        out[k] = im
+    return out
 
 
 def _resolve_image(root: Path, fp: str) -> Path | None:

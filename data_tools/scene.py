@@ -158,14 +158,16 @@ class Scene:
         w = int(width) if width is not None else int(round(W / downscale))
         h = int(round(H * w / W))
         sx, sy = w / W, h / H
-        imgs = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in self.images])
+        imgs = np.empty((len(self), h, w, 3), np.float32)  # [N,h,w,3], filled in place (no per-image list)
+        for k, im in enumerate(self.images):
+            imgs[k] = cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA)
         dep = None
         if self.depth is not None:
             dep = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA) for d in self.depth])
         Ks = self.Ks.copy()
         Ks[:, 0] *= sx  # continuous (+0.5) pixel coordinates scale exactly
         Ks[:, 1] *= sy
-        return Scene(imgs.astype(np.float32), Ks, self.c2w, self.names, self.file_paths, self.root, dep,
+        return Scene(imgs, Ks, self.c2w, self.names, self.file_paths, self.root, dep,
                      self.bounds, self.format, dict(self.meta))
 
     def describe(self) -> str:

@@ -144,3 +144,17 @@ def test_a_killed_run_resumes_through_the_cli(data, tmp_path):
     a = json.loads((full / "transforms.json").read_text())
     b = json.loads((out / "transforms.json").read_text())
     assert np.allclose(_c2w(a), _c2w(b), atol=1e-6)
+
+
+def test_matching_resolution_is_capped_for_wide_input(data, tmp_path, capsys):
+    """Above match_max_width the CLI matches at that width (HD video stays bounded in memory and time), never
+    below the training width; at or below it, at the images' own resolution."""
+    def matching_at(name, *extra):
+        code = main(["run", str(data), "--out", str(tmp_path / name), *FAST, *extra])
+        text = capsys.readouterr().out
+        assert code == 0, text
+        return text.split("(matching at ")[1].split(")")[0].split(" ")[0]
+
+    assert matching_at("own", "--width", "32") == "64x48"
+    assert matching_at("capped", "--width", "32", "--set=match_max_width=48") == "48x36"
+    assert matching_at("not-below-training", "--width", "40", "--set=match_max_width=16") == "40x30"

@@ -11,6 +11,7 @@ from ctnerf_lite.ctnerf import (
     centre_given_rotation,
     compose_update,
     essential_init,
+    make_optimiser,
     object_bounds,
     pnp_init,
     pose_errors,
@@ -98,6 +99,39 @@ def test_deterministic_for_a_seed(orbit96):
     a = run(imgs[:5], K, cfg, _matcher(imgs, cfg), progress=False)
     b = run(imgs[:5], K, cfg, _matcher(imgs, cfg), progress=False)
     assert np.array_equal(a.c2w, b.c2w)
+
+
+def _moved(opt, stage):
+    """Run ``stage``; -> (frames whose pose changed, whether the field changed, rotations changed per frame)."""
+    P0 = opt.poses().detach().clone()
+    F0 = [t.detach().clone() for t in opt.field.parameters()]
+    opt.run_stage(stage)
+    P1 = opt.poses().detach()
+    moved = [k for k in range(opt.N) if (P1[k] - P0[k]).abs().max() > 1e-6]
+    rot = [k for k in range(opt.N) if (P1[k, :3, :3] - P0[k, :3, :3]).abs().max() > 1e-6]
+    return moved, any(not torch.equal(a, b) for a, b in zip(F0, opt.field.parameters())), rot
+
+
+def test_each_stage_moves_what_its_spec_says(orbit96):
+    """A Stage record is what runs: tracking moves only P_i with the field frozen; window BA the last n_window
+    poses and the field; global BA every registered pose but the gauge frame 0; init's poses keep their
+    rotations (translations move); BARF, which has no gauge, moves frame 0 too."""
+    imgs, _, K, _ = orbit96
+    cfg = get_config("smoke", test_every=0, **TINY)
+    opt = make_optimiser(imgs[:6], K, cfg, _matcher(imgs, cfg))
+    opt.initialise()
+    for i in range(3, 6):
+        opt.add_frame(i)
+    assert opt.active == [0, 1, 2, 3, 4, 5]
+    assert _moved(opt, opt.track_stage(5))[:2] == ([5], False)
+    assert _moved(opt, opt.window_stage(5))[:2] == ([2, 3, 4, 5], True)
+    assert _moved(opt, opt.global_stage(5))[:2] == ([1, 2, 3, 4, 5], True)
+    moved, field, rot = _moved(opt, opt.init_stage())  # every registered frame, rotations held
+    assert moved == [1, 2, 3, 4, 5] and field and rot == []
+    barf = make_optimiser(imgs[:6], K, cfg.replace(method="barf"), _matcher(imgs, cfg))
+    barf.fit()
+    assert type(barf).__name__ == "BARF" and not torch.allclose(barf.poses([0])[0], torch.eye(4), atol=1e-5)
+    assert opt.gauge_frame == 0 and torch.allclose(opt.poses([0])[0], torch.eye(4))
 
 
 def test_too_few_frames(orbit96):

@@ -1243,6 +1243,7 @@ class Optimiser:
         self.tracks: Tracks | None = None  # multi-view tracks of the posed frames (sparse BA), rebuilt per frame
         self.points: nn.Parameter | None = None  # [tracks.n, 3] their 3D points, optimised with the poses
         self.points_opt = None
+        self._drawn_from = None  # the edge set whose matches are concatenated for drawing (see draw)
         self.active: list = []  # training frames registered so far, in the order they joined
         self.deferred: dict = {}  # frame -> why it failed its check (retried later; unregistered if it never passes)
         self.since_retry = 0  # frames registered since the deferred ones were last retried
@@ -1359,12 +1360,9 @@ class Optimiser:
         l_rp = torch.zeros(())
         if (cfg.reproj_weight > 0 or cfg.epipolar_weight > 0) and edges:
             both = [(a, b) for a, b in edges] + [(b, a) for a, b in edges]  # both directions of each edge
-            drawn = draw_correspondences([self.pair(a, b) for a, b in both], cfg.n_s_total, self.gen)
-            kept = [(a, b, q, p, cc) for (a, b), (q, p, cc) in zip(both, drawn) if len(q)]
-            if kept:
-                q, p, cc = (torch.cat([k[n] for k in kept]) for n in (2, 3, 4))
-                j1 = torch.cat([torch.full((len(k[2]),), k[0]) for k in kept])
-                j2 = torch.cat([torch.full((len(k[2]),), k[1]) for k in kept])
+            drawn = self.draw(both)
+            if drawn is not None:
+                q, p, cc, j1, j2 = drawn
                 P1, P2, K1, K2 = self.poses(j1), self.poses(j2), self.Ks[j1], self.Ks[j2]
                 if cfg.reproj_weight > 0:
                     l_rp, _, _ = reprojection_loss(self.field, q, p, cc, P1, P2, K1, self.box, self.near, self.far,
@@ -1375,6 +1373,28 @@ class Optimiser:
         if cfg.rot_weight > 0 and edges:
             loss = loss + self.rotation_term(edges)
         return loss, l_rp
+
+    def draw(self, both: list):
+        """N_s matches from each directed edge (a, b) of ``both``: the draws of :func:`draw_correspondences` (the
+        same random numbers), gathered at once from the edges' matches concatenated once per edge set (a long
+        sequence has hundreds of edges; per-edge indexing in Python dominated global BA).
+        -> (q [M,2] in frame a, p [M,2] in frame b, conf [M], a [M], b [M]) or None when no edge has matches."""
+        key = tuple(both)
+        if self._drawn_from is None or self._drawn_from[0] != key:
+            ms = [self.pair(a, b) for a, b in both]
+            sizes = [len(m[0]) for m in ms]
+            offsets = np.cumsum([0] + sizes[:-1]).tolist()
+            cat = [torch.cat([m[n] for m in ms]) for n in range(3)]  # q [S,2], p [S,2], conf [S]
+            ends = torch.as_tensor(both, dtype=torch.long).reshape(-1, 2)  # [E, 2]
+            self._drawn_from = (key, sizes, offsets, *cat, ends)
+        _, sizes, offsets, Q, P, C, ends = self._drawn_from
+        nz = [k for k, n in enumerate(sizes) if n]
+        if not nz:
+            return None
+        n_s = max(1, self.cfg.n_s_total // len(both))
+        idx = torch.cat([torch.randint(0, sizes[k], (n_s,), generator=self.gen) + offsets[k] for k in nz])
+        e = torch.as_tensor(nz).repeat_interleave(n_s)
+        return Q[idx], P[idx], C[idx], ends[e, 0], ends[e, 1]
 
     def sparse_terms(self, frames: set, alpha) -> torch.Tensor:
         """Beyond the paper: sparse BA over track observations in ``frames`` (points and poses; depth-free) and
@@ -1879,6 +1899,7 @@ class Optimiser:
         self.field_opt.load_state_dict(s["field_opt"])
         self.poses.load_state_dict(s["poses"])
         self.pairs, self.edges, self.active = s["pairs"], [tuple(e) for e in s["edges"]], list(s["active"])
+        self._drawn_from = None
         self.test_edges = [tuple(e) for e in s["test_edges"]]
         self.done_frames, self.log, self.stage_count = s["done_frames"], list(s["log"]), s["stage_count"]
         self.finished = s["finished"]

@@ -173,7 +173,7 @@ def view_metrics(opt: Optimiser, scene, frames: list, sim: Sim3 | None, test_ini
         def render():
             with torch.no_grad():
                 return render_image(opt.field, opt.poses([i])[0], opt.Ks[i], W, H, opt.box, opt.near, opt.far,
-                                    opt.cfg.n_samples, None)
+                                    opt.cfg.n_samples, None, white_bg=opt.cfg.white_bg)
 
         before = psnr(render()["rgb"], img) if optimise else None
         if optimise and iters > 0:
@@ -382,6 +382,6 @@ def render_path(opt: Optimiser, path: np.ndarray, K: np.ndarray, size) -> np.nda
     with torch.no_grad():
         for P in path:
             r = render_image(opt.field, torch.as_tensor(P, dtype=torch.float32), Kt, W, H, opt.box, opt.near, opt.far,
-                             opt.cfg.n_samples, None)
+                             opt.cfg.n_samples, None, white_bg=opt.cfg.white_bg)
             out.append(r["rgb"].clamp(0, 1).numpy())
     return np.stack(out)

@@ -234,7 +234,7 @@ def eval_figures(out, scene, report: dict, state: dict | None, n_between: int = 
     for row, i in zip(axes, pick):
         with torch.no_grad():
             r = render_image(opt.field, torch.as_tensor(est[i], dtype=torch.float32), opt.Ks[i], W, H, opt.box,
-                             opt.near, opt.far, opt.cfg.n_samples, None)
+                             opt.near, opt.far, opt.cfg.n_samples, None, white_bg=opt.cfg.white_bg)
         show_image(scene.images[i], row[0], f"input {scene.names[i]}")
         show_image(r["rgb"].clamp(0, 1).numpy(), row[1], "rendered")
         row[2].imshow(r["depth"].numpy(), cmap="magma")

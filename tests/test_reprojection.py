@@ -91,6 +91,34 @@ def test_select_sparse_and_draw():
     assert [len(d[0]) for d in drawn] == [64] * 4  # N_s = 256 / len(E)
 
 
+
+@pytest.mark.parametrize("n_edges", [1, 3, 200])
+def test_optimiser_draw_equals_draw_correspondences(n_edges):
+    """The optimiser's batched draw gives exactly what draw_correspondences gives from the same generator state,
+    concatenated in edge order with the frames of each match (an edge without matches contributes nothing)."""
+    from ctnerf_lite.ctnerf import Optimiser
+
+    rng = np.random.default_rng(1)
+    N = n_edges + 2
+    opt = Optimiser(np.zeros((N, 8, 8, 3), np.float32), np.eye(3), get_config("smoke"), None)
+    edges = [(k, k + 1 + k % 2) for k in range(n_edges)]
+    for n, e in enumerate(edges):
+        m = 0 if (n == 1 and n_edges > 1) else int(rng.integers(1, 40))  # edge 1 has no matches
+        opt.pairs[e] = tuple(torch.as_tensor(rng.random(sh), dtype=torch.float32) for sh in ((m, 2), (m, 2), (m,)))
+    both = edges + [(b, a) for a, b in edges]
+    for _ in range(2):  # the second call uses the cached concatenation
+        g = torch.Generator().manual_seed(int(rng.integers(1 << 30)))
+        opt.gen.set_state(g.get_state())
+        q, p, c, a, b = opt.draw(both)
+        ref = draw_correspondences([opt.pair(i, j) for i, j in both], opt.cfg.n_s_total, g)
+        keep = [(e, r) for e, r in zip(both, ref) if len(r[0])]
+        assert torch.equal(q, torch.cat([r[0] for _, r in keep])) and torch.equal(p, torch.cat([r[1] for _, r in keep]))
+        assert torch.equal(c, torch.cat([r[2] for _, r in keep]))
+        assert a.tolist() == [e[0] for e, r in keep for _ in range(len(r[0]))]
+        assert b.tolist() == [e[1] for e, r in keep for _ in range(len(r[0]))]
+        assert torch.equal(opt.gen.get_state(), g.get_state())  # the same random numbers were consumed
+
+
 def test_epipolar_error_zero_on_truth_scale_free_and_gradients():
     """The Sampson term (beyond the paper): ~0 for exact matches, blind to the global scale, grows with a
     rotation error, and its gradients agree with finite differences."""

@@ -92,6 +92,11 @@ class Config:
     track pixels, DS-NeRF style; 0 = off, the paper)."""
     ds_rays: int = 128
     """Rays per iteration for the depth supervision."""
+    ds_weighted: bool = False
+    """Weight each depth target by its point's triangulation angle (/ ds_angle_deg, capped at 1) and a Cauchy
+    weight of its reprojection residual (scale ba_huber_px); False: every target counts the same."""
+    ds_angle_deg: float = 5.0
+    """Triangulation angle at which a point counts fully as a depth target (with ds_weighted)."""
     track_max_px: float = 3.0
     """Observations reprojecting worse than this (px) are dropped when a track is triangulated."""
     track_min_angle_deg: float = 1.0
@@ -241,7 +246,8 @@ RANGES = {
     "n_s_total": (1, 1 << 20), "reproj_weight": (0, INF), "reproj_cap": (0, INF), "epipolar_weight": (0, INF),
 "rot_weight": (0, INF), "rot_huber_deg": (1e-6, 180),
     "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
-    "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "track_max_px": (1e-3, INF),
+    "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "ds_angle_deg": (1e-6, 180),
+    "track_max_px": (1e-3, INF),
     "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "match_max_width": (0, 1 << 16),
     "n_init": (2, 1 << 16),
     "n_window": (1, 1 << 16), "beta_init": (0, 1 << 30), "beta_track": (0, 1 << 30), "beta_window": (0, 1 << 30),

@@ -715,20 +715,21 @@ def build_tracks(pairs: dict, edges: list, min_len: int = 2) -> Tracks:
 
 
 def triangulate_tracks(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, max_px: float = 3.0,
-                       min_angle_deg: float = 1.0, return_inliers: bool = False):
+                       min_angle_deg: float = 1.0, return_inliers: bool = False, return_angle: bool = False):
     """Triangulate every track from its observations in the posed ``frames`` (float64, vectorised over tracks).
 
     First from the track's best-conditioned pair (the two rays furthest apart), then, with the observations that
     reproject within ``max_px`` of that point, the point nearest to all their rays (least squares: sum of
     (I - d d^T)).  A track is valid with >= 2 inliers in front of their cameras, spanning >= ``min_angle_deg``;
     an outlier in the best pair makes the track invalid rather than wrong.  c2w [N,4,4], Ks [N,3,3].
-    -> X [n,3] (float32), valid [n] bool (and with ``return_inliers`` the inlier observations [O] bool).
+    -> X [n,3] (float32), valid [n] bool (and with ``return_inliers`` the inlier observations [O] bool, with
+    ``return_angle`` each track's triangulation angle [n] in degrees, float32).
     """
     n = tracks.n
     X = torch.zeros(n, 3, dtype=torch.float64)
     if n == 0:
         return (X.float(), torch.zeros(0, dtype=torch.bool)) + ((torch.zeros(0, dtype=torch.bool),) if return_inliers
-                                                               else ())
+                                                               else ()) + ((torch.zeros(0),) if return_angle else ())
     c2w, Ks = c2w.detach().double(), Ks.double()
     use = torch.isin(tracks.frame, torch.as_tensor(list(frames), dtype=torch.long))
     f, uv, t = tracks.frame, tracks.uv.double(), tracks.track
@@ -778,7 +779,7 @@ def triangulate_tracks(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fram
     spread = torch.full((n,), 1.0, dtype=torch.float64).scatter_reduce(0, t, cosang, "amin")
     angle = 2 * torch.rad2deg(torch.acos(spread.clamp(-1, 1)))
     valid = ok & (cnt >= 2) & (angle >= min_angle_deg) & torch.isfinite(X).all(-1)
-    return (X.float(), valid) + ((use,) if return_inliers else ())
+    return (X.float(), valid) + ((use,) if return_inliers else ()) + ((angle.float(),) if return_angle else ())
 
 
 def multiview_residuals(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, min_views: int = 3,
@@ -1243,6 +1244,7 @@ class Optimiser:
         self.tracks: Tracks | None = None  # multi-view tracks of the posed frames (sparse BA), rebuilt per frame
         self.points: nn.Parameter | None = None  # [tracks.n, 3] their 3D points, optimised with the poses
         self.points_opt = None
+        self.point_angle: torch.Tensor | None = None  # [tracks.n] their triangulation angles (deg)
         self._drawn_from = None  # the edge set whose matches are concatenated for drawing (see draw)
         self.active: list = []  # training frames registered so far, in the order they joined
         self.deferred: dict = {}  # frame -> why it failed its check (retried later; unregistered if it never passes)
@@ -1418,8 +1420,24 @@ class Optimiser:
                             generator=self.gen)["depth"]
             _, zp = project(self.points[T.track[sel[:k]]].detach(), P[:k], K[:k])
             ok = zp > 1e-3
-            loss = loss + cfg.ds_weight * ((z - zp).abs() / zp.clamp_min(1e-3))[ok].mean() if ok.any() else loss
+            e = (z - zp).abs() / zp.clamp_min(1e-3)  # relative depth error at the track pixels [k]
+            if cfg.ds_weighted and ok.any():
+                w = self.ds_weights(sel[:k], P[:k], K[:k])[ok]
+                loss = loss + cfg.ds_weight * (w * e[ok]).sum() / w.sum().clamp_min(1e-12)
+            elif ok.any():
+                loss = loss + cfg.ds_weight * e[ok].mean()
         return loss
+
+    @torch.no_grad()
+    def ds_weights(self, obs: torch.Tensor, P: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        """Confidence of a track's point as a depth target at observations ``obs`` [S] (seen with poses P, K):
+        its triangulation angle relative to cfg.ds_angle_deg (capped at 1; a narrow baseline gives an uncertain
+        depth) times a Cauchy weight 1 / (1 + (r / ba_huber_px)^2) of its reprojection residual r there.  [S]"""
+        T = self.tracks
+        uv_hat, _ = project(self.points[T.track[obs]], P, K)
+        r = (uv_hat - T.uv[obs]).norm(dim=-1)
+        w_angle = (self.point_angle[T.track[obs]] / self.cfg.ds_angle_deg).clamp(max=1.0)
+        return w_angle / (1.0 + (r / self.cfg.ba_huber_px) ** 2)
 
     def update_tracks(self, posed: list):
         """Rebuild the tracks from every training edge and triangulate them from the ``posed`` frames (as
@@ -1427,12 +1445,13 @@ class Optimiser:
         if not self.cfg.tracks:
             return
         T = build_tracks(self.pairs, self.edges)
-        X, valid = triangulate_tracks(T, self.poses().detach(), self.Ks, posed, self.cfg.track_max_px,
-                                      self.cfg.track_min_angle_deg)
+        X, valid, angle = triangulate_tracks(T, self.poses().detach(), self.Ks, posed, self.cfg.track_max_px,
+                                             self.cfg.track_min_angle_deg, return_angle=True)
         keep = valid[T.track] if T.n else torch.zeros(0, dtype=torch.bool)
         new_id = torch.cumsum(valid.long(), 0) - 1
         self.tracks = Tracks(T.frame[keep], T.uv[keep], new_id[T.track[keep]] if T.n else T.track, int(valid.sum()))
         self.points = nn.Parameter(X[valid].to(self.dev))
+        self.point_angle = angle[valid].to(self.dev)  # [tracks.n] triangulation angle (deg), for DS weights
         self.points_opt = torch.optim.Adam([self.points], self.cfg.lr_points)
 
     # ------------------------------------------------------------------ one stage, given as data

@@ -271,6 +271,30 @@ def test_triangulation_recovers_points_and_rejects_outliers_and_narrow_rays():
     assert not valid.any()
 
 
+
+def test_triangulation_angle_and_depth_target_weights():
+    """return_angle gives each track's ray spread (two views: exactly the angle between the rays); the depth
+    targets' weights are min(1, angle / ds_angle_deg) / (1 + (residual / ba_huber_px)^2)."""
+    from ctnerf_lite.ctnerf import Optimiser, Tracks, project, triangulate_tracks
+
+    K, X, c2w, f, t, uv = _scene(n_cams=2)
+    T = Tracks(f, uv.float(), t, len(X))
+    _, valid, angle = triangulate_tracks(T, c2w, K.expand(2, 3, 3), [0, 1], return_angle=True)
+    r0, r1 = X - c2w[0, :3, 3], X - c2w[1, :3, 3]
+    true = torch.rad2deg(torch.acos((r0 * r1).sum(-1) / (r0.norm(dim=-1) * r1.norm(dim=-1))))
+    assert valid.all() and torch.allclose(angle.double(), true, atol=1e-3)
+    cfg = get_config("smoke", ds_angle_deg=5.0, ba_huber_px=1.0)
+    opt = Optimiser(np.zeros((1, 8, 8, 3), np.float32), K.numpy(), cfg, None)
+    Xs = torch.tensor([[0.0, 0.0, 4.0], [0.5, 0.2, 3.0], [-0.3, 0.1, 5.0]])
+    P, Kf = torch.eye(4).expand(3, 4, 4), K.float().expand(3, 3, 3)
+    uv3, _ = project(Xs, P, Kf)
+    uv3[2, 0] += 1.0  # the third point reprojects 1 px off (= ba_huber_px)
+    opt.tracks, opt.points = Tracks(torch.zeros(3, dtype=torch.long), uv3, torch.arange(3), 3), Xs
+    opt.point_angle = torch.tensor([10.0, 1.0, 10.0])  # wide, narrow (1/5 of ds_angle_deg), wide
+    w = opt.ds_weights(torch.arange(3), P, Kf)
+    assert torch.allclose(w, torch.tensor([1.0, 0.2, 0.5]), atol=1e-5), w
+
+
 def test_sparse_ba_recovers_known_poses_and_points_from_noisy_starts():
     from ctnerf_lite.ctnerf import Tracks, compose_update, rotation_error_deg, sparse_ba_loss
 

@@ -293,7 +293,7 @@ def scaling(preset: str, out: Path, fresh: bool, threads: int) -> str:
             if e["stage"] in ("track", "window", "global"):
                 per_frame[e["frame"]] = per_frame.get(e["frame"], 0.0) + e["seconds"]
         st = {s: sum(e["seconds"] for e in log if e["stage"] == s)
-              for s in ("init", "track", "window", "global", "post")}
+              for s in ("init", "track", "window", "global", "post", "polish", "refit")}
         fr = sorted(per_frame)
         first, last = fr[:10], fr[-10:]
         r.update(stage_s=st, frame_s_first10=np.mean([per_frame[k] for k in first]) if first else None,

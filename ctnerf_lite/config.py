@@ -101,6 +101,12 @@ class Config:
     """Observations reprojecting worse than this (px) are dropped when a track is triangulated."""
     track_min_angle_deg: float = 1.0
     """Tracks whose rays span less than this angle are not triangulated (no depth from them)."""
+    polish_iters: int = 100
+    """Beyond the paper: Levenberg-Marquardt iterations of a final classical sparse BA after post optimisation (the
+    tracks re-triangulated, poses and points solved with the points eliminated by the Schur complement; over the
+    frames that pass the registration checks; 0 = off, the paper)."""
+    polish_field_iters: int = 100
+    """Field-only iterations after that polish (poses frozen), so that renders follow the polished poses."""
     match_upsample_below: int = 480
     """Match at 2x (or more) when the image is narrower than this many pixels."""
     match_max_width: int = 1024
@@ -247,7 +253,7 @@ RANGES = {
 "rot_weight": (0, INF), "rot_huber_deg": (1e-6, 180),
     "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
     "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "ds_angle_deg": (1e-6, 180),
-    "track_max_px": (1e-3, INF),
+    "track_max_px": (1e-3, INF), "polish_iters": (0, 1 << 20), "polish_field_iters": (0, 1 << 30),
     "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "match_max_width": (0, 1 << 16),
     "n_init": (2, 1 << 16),
     "n_window": (1, 1 << 16), "beta_init": (0, 1 << 30), "beta_track": (0, 1 << 30), "beta_window": (0, 1 << 30),
@@ -288,10 +294,10 @@ PRESETS: dict[str, Config] = {
 
 PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", epipolar_weight=0.0,
                       reproj_weight=1.0, bounds="fixed", rot_weight=0.0, tracks=False, ba_weight=0.0, ds_weight=0.0,
-                      defer=False)
+                      polish_iters=0, defer=False)
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
 edges only, tracking from P_{i-1}, the first rotations held at identity, no epipolar or relative-rotation term,
-the configured bounds, no tracks / sparse BA / depth supervision, no deferral of failed frames.
+the configured bounds, no tracks / sparse BA / depth supervision / final BA polish, no deferral of failed frames.
 Field-side additions (tri-plane field, distortion loss, matching upsampled below 480 px) stay as the preset has
 them."""
 

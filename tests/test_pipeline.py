@@ -54,7 +54,11 @@ def test_smoke_recovers_12_frames(orbit96):
     assert 7 in res.test  # the held-out frame got a pose too
     assert err["rot_deg"][7] <= 1.6
     stages = [e["stage"] for e in res.log]
-    assert stages[0] == "init" and {"track", "window", "global", "post", "track_test"} <= set(stages)
+    assert stages[0] == "init" and {"track", "window", "global", "post", "polish", "refit", "track_test"} <= set(stages)
+    assert stages.index("post") < stages.index("polish") == stages.index("refit") - 1  # then the held-out pose:
+    assert res.log[-1]["frame"] == 7 and res.log[-1]["stage"] in ("track_test", "test_time")
+    polish = res.log[stages.index("polish")]
+    assert polish["frames"] == 11 and polish["cost"][1] < polish["cost"][0] and polish["moved_deg_max"] > 0
 
 
 def test_resume_is_exact_and_finished_runs_are_not_redone(orbit96):

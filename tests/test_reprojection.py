@@ -330,8 +330,61 @@ def test_sparse_ba_recovers_known_poses_and_points_from_noisy_starts():
     s = (P[1:, :3, 3] * gt[1:, :3, 3]).sum() / (P[1:, :3, 3] ** 2).sum()
     assert rotation_error_deg(start.numpy()[:, :3, :3], gt[:, :3, :3]).max() > 0.5  # the start is off
     assert float(loss) < 1e-7 * before
-    assert rot.max() < 1e-3  # measured 2e-4 deg
+    assert rot.max() < 1e-3  # measured 8e-5 deg
     assert np.abs(s * P[:, :3, 3] - gt[:, :3, 3]).max() < 2e-5  # measured 4e-6
+
+
+
+@pytest.mark.parametrize("n", [1, 7])
+def test_projection_jacobians_match_autograd(n):
+    from ctnerf_lite.ctnerf import project, projection_jacobians, se3_exp
+
+    rng = np.random.default_rng(n)
+    K = torch.tensor([[150.0, 0, 70], [0, 140.0, 50], [0, 0, 1]], dtype=torch.float64).expand(n, 3, 3)
+    c2w = se3_exp(torch.tensor(rng.normal(0, 0.3, (n, 6))))
+    X = (c2w[:, :3, :3] @ torch.tensor(rng.uniform([-1, -1, 2], [1, 1, 4], (n, 3)))[..., None])[..., 0] \
+        + c2w[:, :3, 3]  # in front of each camera
+    uv, z, Jp, Jx = projection_jacobians(X, c2w, K)
+    uv_ref, z_ref = project(X, c2w, K)
+    assert torch.allclose(uv, uv_ref, atol=1e-10) and torch.allclose(z, z_ref, atol=1e-12)
+    for o in range(n):
+        jp = torch.autograd.functional.jacobian(
+            lambda xi: project(X[o:o + 1], compose_update(c2w[o:o + 1], xi[None]), K[o:o + 1])[0][0],
+            torch.zeros(6, dtype=torch.float64))
+        jx = torch.autograd.functional.jacobian(lambda x: project(x[None], c2w[o:o + 1], K[o:o + 1])[0][0], X[o])
+        assert torch.allclose(Jp[o], jp, atol=1e-9) and torch.allclose(Jx[o], jx, atol=1e-9)
+
+
+@pytest.mark.parametrize("outliers", [False, True])
+def test_bundle_adjust_converges_to_known_poses_and_points(outliers):
+    from ctnerf_lite.ctnerf import Tracks, bundle_adjust, rotation_error_deg
+
+    K, X, c2w, f, t, uv = _scene(n_cams=5, n_pts=300, seed=3)
+    rng = np.random.default_rng(4)
+    uv = uv.clone()
+    bad = torch.arange(0, len(uv), 37)
+    if outliers:
+        uv[bad] += torch.tensor(rng.normal(0, 20, (len(bad), 2)))  # 2.7 % gross mismatches
+    T = Tracks(f, uv.float(), t, len(X))
+    start = compose_update(c2w, torch.tensor(rng.normal(0, 0.02, (5, 6))))  # ~1 deg, ~2 cm off
+    start[0] = c2w[0]
+    pts = X + torch.tensor(rng.normal(0, 0.05, X.shape))
+    out, Xo, info = bundle_adjust(T, torch.ones(len(f), dtype=torch.bool), pts, start, K.expand(5, 3, 3), fixed=0)
+    P, gt = out.numpy(), c2w.numpy()
+    rot = rotation_error_deg(P[:, :3, :3], gt[:, :3, :3])
+    s = (P[1:, :3, 3] * gt[1:, :3, 3]).sum() / (P[1:, :3, 3] ** 2).sum()  # the free scale, about frame 0
+    assert torch.equal(out[0], start[0])  # the gauge frame never moves
+    assert rotation_error_deg(start.numpy()[:, :3, :3], gt[:, :3, :3]).max() > 0.5  # the start is off
+    assert info["cost"][1] < info["cost"][0]
+    if outliers:  # the minimum of the Huber cost, the one the true poses lead to, far from least squares'
+        ref, _, _ = bundle_adjust(T, torch.ones(len(f), dtype=torch.bool), X, c2w, K.expand(5, 3, 3), fixed=0)
+        l2, _, _ = bundle_adjust(T, torch.ones(len(f), dtype=torch.bool), pts, start, K.expand(5, 3, 3), fixed=0,
+                                 delta=1e6)
+        assert rotation_error_deg(P[:, :3, :3], ref.numpy()[:, :3, :3]).max() < 1e-3  # measured 8e-5 deg
+        assert rot.max() < 0.5 < 5 < rotation_error_deg(l2.numpy()[:, :3, :3], gt[:, :3, :3]).max()  # 0.16, 7.2
+    else:  # measured 1.4e-6 deg, centres 1e-7, points 1.5e-6 (the pixels are float32)
+        assert info["median_px"][1] < 1e-4 and rot.max() < 1e-4
+        assert np.abs(s * P[:, :3, 3] - gt[:, :3, 3]).max() < 1e-6 and (s * Xo - X).norm(dim=-1).max() < 1e-5
 
 
 def _chain(scales, n_pts=600, seed=0):

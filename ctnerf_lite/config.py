@@ -105,6 +105,8 @@ class Config:
     """Beyond the paper: Levenberg-Marquardt iterations of a final classical sparse BA after post optimisation (the
     tracks re-triangulated, poses and points solved with the points eliminated by the Schur complement; over the
     frames that pass the registration checks; 0 = off, the paper)."""
+    polish_each_frame: bool = False
+    """Also run that sparse BA after every frame's global BA (as incremental SfM does), before the field adapts."""
     polish_field_iters: int = 100
     """Field-only iterations after that polish (poses frozen), so that renders follow the polished poses."""
     match_upsample_below: int = 480

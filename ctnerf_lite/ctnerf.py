@@ -1841,6 +1841,8 @@ class Optimiser:
                 self.window_ba(i)
             if cfg.use_global:
                 self.global_ba(i)
+            if cfg.polish_each_frame and self.uses_correspondences and cfg.tracks and cfg.polish_iters > 0:
+                self.lm_ba(list(self.active), "lm")
             self.since_retry += 1
             if self.deferred and self.since_retry >= cfg.defer_retry_every:
                 self.retry_deferred()
@@ -1998,15 +2000,23 @@ class Optimiser:
         self.finished = True
 
     def polish(self) -> dict:
-        """Beyond the paper: a classical sparse bundle adjustment run to convergence (:func:`bundle_adjust`) over
-        the frames that pass the registration checks, from the poses post optimisation left: the tracks are
-        re-triangulated, poses and points solved by Levenberg-Marquardt, then the field alone is refit
+        """Beyond the paper: a classical sparse bundle adjustment run to convergence (:meth:`lm_ba`) over the frames
+        that pass the registration checks, from the poses post optimisation left; then the field alone is refit
         (:meth:`refit_stage`) so that renders follow the polished poses.  -> the log entry."""
-        cfg, P = self.cfg, self.poses().detach()
         frames = [r["frame"] for r in self.quality() if r["registered"] and r["frame"] in self.active]
+        entry = self.lm_ba(frames, "polish")
+        if self.cfg.polish_field_iters > 0:
+            self.run_stage(self.refit_stage())
+        return entry
+
+    def lm_ba(self, frames: list, name: str) -> dict:
+        """The tracks re-triangulated from ``frames`` and their poses and points solved by :func:`bundle_adjust`
+        (Levenberg-Marquardt, cfg.polish_iters); the gauge frame stays.  The points restart from the new poses.
+        -> the log entry (stage ``name``)."""
+        cfg, P = self.cfg, self.poses().detach()
         T = build_tracks(self.pairs, self.edges)
-        entry = {"frame": self.N - 1, "stage": "polish", "iterations": 0, "photo": float("nan"), "reproj": float("nan"),
-                 "seconds": 0.0}
+        entry = {"frame": self.N - 1 if name == "polish" else max(frames), "stage": name, "iterations": 0,
+                 "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}
         if len(frames) >= 2 and T.n:
             X, valid, inl = triangulate_tracks(T, P, self.Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg,
                                                return_inliers=True)
@@ -2023,8 +2033,6 @@ class Optimiser:
         if self.callback:
             self.callback(entry, self)
         self.update_tracks(self.active)
-        if cfg.polish_field_iters > 0:
-            self.run_stage(self.refit_stage())
         return entry
 
     def refit_stage(self) -> Stage:

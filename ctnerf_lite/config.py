@@ -106,7 +106,8 @@ class Config:
     tracks re-triangulated, poses and points solved with the points eliminated by the Schur complement; over the
     frames that pass the registration checks; 0 = off, the paper)."""
     polish_each_frame: bool = False
-    """Also run that sparse BA after every frame's global BA (as incremental SfM does), before the field adapts."""
+    """Also run that sparse BA after every frame's global BA (as incremental SfM does), before the field adapts
+    (measured: lego 1.69 -> 2.79 deg, fern 0.49 -> 0.51 deg against the final one alone; off)."""
     polish_field_iters: int = 100
     """Field-only iterations after that polish (poses frozen), so that renders follow the polished poses."""
     match_upsample_below: int = 480

@@ -105,6 +105,12 @@ class Config:
     """Beyond the paper: Levenberg-Marquardt iterations of a final classical sparse BA after post optimisation (the
     tracks re-triangulated, poses and points solved with the points eliminated by the Schur complement; over the
     frames that pass the registration checks; 0 = off, the paper)."""
+    polish_huber_sigma: float = 3.0
+    """Huber threshold of that final BA in units of the tracks' noise (their median reprojection error, px; at
+    least 0.1 px)."""
+    polish_inlier_sigma: float = 10.0
+    """Observations enter the final BA when they reproject within this many times the tracks' noise (at least
+    0.5 px, at most track_max_px)."""
     polish_each_frame: bool = False
     """Also run that sparse BA after every frame's global BA (as incremental SfM does), before the field adapts
     (measured: lego 1.69 -> 2.79 deg, fern 0.49 -> 0.51 deg against the final one alone; off)."""
@@ -257,6 +263,7 @@ RANGES = {
     "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
     "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "ds_angle_deg": (1e-6, 180),
     "track_max_px": (1e-3, INF), "polish_iters": (0, 1 << 20), "polish_field_iters": (0, 1 << 30),
+    "polish_huber_sigma": (1e-3, INF), "polish_inlier_sigma": (1e-3, INF),
     "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "match_max_width": (0, 1 << 16),
     "n_init": (2, 1 << 16),
     "n_window": (1, 1 << 16), "beta_init": (0, 1 << 30), "beta_track": (0, 1 << 30), "beta_window": (0, 1 << 30),

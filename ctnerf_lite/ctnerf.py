@@ -873,6 +873,20 @@ def sparse_ba_loss(X: torch.Tensor, tracks: Tracks, obs: torch.Tensor, c2w: torc
     return huber(r, delta).mean()
 
 
+def track_noise_px(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, max_px: float = 3.0,
+                   min_angle_deg: float = 1.0) -> float:
+    """The tracks' measurement noise, estimated: the median reprojection error (px) of the inlier observations of
+    the tracks triangulated from ``frames`` (:func:`triangulate_tracks`).  ~0.08 px on the synthetic scenes,
+    0.26 px on fern's foliage: robust thresholds in units of it adapt to how well a sequence matches."""
+    X, valid, inl = triangulate_tracks(tracks, c2w, Ks, frames, max_px, min_angle_deg, return_inliers=True)
+    o = valid[tracks.track] & inl
+    if not o.any():
+        return float(max_px)
+    f = tracks.frame[o]
+    uv, _ = project(X.double()[tracks.track[o]], c2w.detach().double()[f], Ks.double()[f])
+    return float((uv - tracks.uv[o].double()).norm(dim=-1).median())
+
+
 def projection_jacobians(X: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor):
     """Pinhole projection of world points and its Jacobians, the textbook way (no autograd).
 
@@ -2011,18 +2025,22 @@ class Optimiser:
 
     def lm_ba(self, frames: list, name: str) -> dict:
         """The tracks re-triangulated from ``frames`` and their poses and points solved by :func:`bundle_adjust`
-        (Levenberg-Marquardt, cfg.polish_iters); the gauge frame stays.  The points restart from the new poses.
+        (Levenberg-Marquardt, cfg.polish_iters), with the inlier and Huber thresholds in units of the tracks' noise
+        (:func:`track_noise_px`); the gauge frame stays.  The points restart from the new poses.
         -> the log entry (stage ``name``)."""
         cfg, P = self.cfg, self.poses().detach()
         T = build_tracks(self.pairs, self.edges)
         entry = {"frame": self.N - 1 if name == "polish" else max(frames), "stage": name, "iterations": 0,
                  "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}
         if len(frames) >= 2 and T.n:
-            X, valid, inl = triangulate_tracks(T, P, self.Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg,
-                                               return_inliers=True)
+            sigma = track_noise_px(T, P, self.Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
+            X, valid, inl = triangulate_tracks(T, P, self.Ks, frames, min(max(cfg.polish_inlier_sigma * sigma, 0.5),
+                                                                          cfg.track_max_px),
+                                               cfg.track_min_angle_deg, return_inliers=True)
             fixed = self.gauge_frame if self.gauge_frame in frames else frames[0]
             c2w, _, info = bundle_adjust(T, valid[T.track] & inl, X, P, self.Ks, fixed, cfg.polish_iters,
-                                         cfg.ba_huber_px)
+                                         max(cfg.polish_huber_sigma * sigma, 0.1))
+            info["sigma_px"] = round(sigma, 4)
             moved = rotation_error_deg(c2w[frames, :3, :3].numpy(), P[frames, :3, :3].double().numpy())
             for k in frames:
                 self.poses.set(k, c2w[k])

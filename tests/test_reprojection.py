@@ -387,6 +387,21 @@ def test_bundle_adjust_converges_to_known_poses_and_points(outliers):
         assert np.abs(s * P[:, :3, 3] - gt[:, :3, 3]).max() < 1e-6 and (s * Xo - X).norm(dim=-1).max() < 1e-5
 
 
+
+def test_track_noise_is_the_median_reprojection_error_and_scales_with_the_pixel_noise():
+    from ctnerf_lite.ctnerf import Tracks, track_noise_px
+
+    K, X, c2w, f, t, uv = _scene(n_cams=5, n_pts=400, seed=5)
+    rng = np.random.default_rng(6)
+    est = {}
+    for sigma in (0.0, 0.2, 0.4):
+        T = Tracks(f, (uv + torch.tensor(rng.normal(0, sigma, uv.shape))).float(), t, len(X))
+        est[sigma] = track_noise_px(T, c2w, K.expand(5, 3, 3), range(5))
+    assert est[0.0] < 1e-3  # exact tracks (float32 pixels): measured 2e-6
+    # per-axis noise sigma: a residual norm's median is ~1.18 sigma, less what the triangulated point absorbs
+    assert 0.5 * 0.2 < est[0.2] < 1.18 * 0.2 and abs(est[0.4] / est[0.2] - 2) < 0.25, est  # 0.196, 0.416
+
+
 def _chain(scales, n_pts=600, seed=0):
     """8 cameras 0.3 apart along x looking down +z at points 3-5 deep, each point seen by a run of 3-4
     consecutive frames (as tracks are), matches only between consecutive frames (exact projections).  Camera k's

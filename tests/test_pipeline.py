@@ -49,7 +49,7 @@ def test_smoke_recovers_12_frames(orbit96):
     res = run(imgs[:12], K, cfg, _matcher(imgs, cfg), progress=False)
     assert res.c2w.shape == (12, 4, 4) and np.isfinite(res.c2w).all()
     err = pose_errors(res.c2w, c2w[:12])
-    # measured 0.57 deg / 0.21 % (frame 7: 0.52 deg); allowed 3x
+    # measured 0.57 deg / 0.21 % (frame 7: 0.52 deg) before the final BA; allowed 3x
     assert err["rot_mean"] <= 1.7 and err["trans_rel"] <= 0.006, (err["rot_mean"], err["trans_rel"])
     assert 7 in res.test  # the held-out frame got a pose too
     assert err["rot_deg"][7] <= 1.6
@@ -327,7 +327,7 @@ def test_unregistrable_frame_is_reported_and_left_out(orbit96, tmp_path, capsys)
     assert "frame 5" not in " ".join(str(e.get("init")) for e in res.log if e["frame"] == 6)
     keep = res.registered
     err = pose_errors(res.c2w[keep], c2w[keep])
-    assert err["rot_mean"] <= 1.0, err["rot_mean"]  # the rest is unaffected (0.37 deg measured, clean 0.35)
+    assert err["rot_mean"] <= 1.0, err["rot_mean"]  # the rest is unaffected (before the final BA: 0.37, clean 0.35)
     # through the CLI: the frame is named on stderr and in report.json, and absent from transforms.json
     data = tmp_path / "data"
     write_synthetic(data, "orbit", 8, (96, 72), arc_deg=96.0)  # the first 8 frames of the 30-frame orbit

@@ -44,27 +44,34 @@ def _stages(log):
     return {e["stage"] for e in log}
 
 
+def _losses(log):
+    """The log's optimisation stages (the final bundle adjustment's and a deferral's lines carry no losses: NaN)."""
+    return [e for e in log if np.isfinite(e["reproj"])]
+
+
 def _c2w(tj):
     return np.array([f["transform_matrix"] for f in tj["frames"]])  # OpenGL axes; relative rotations are the same
 
 
 def test_stage_flags_and_methods(data, tmp_path, capsys):
-    """--no-tracking / --no-window / --no-global drop their stage from the log, --no-reproj zeroes the reprojection
-    loss everywhere, --method barf is one joint stage, cf-nerf has no window BA and no reprojection term."""
+    """--no-tracking / --no-window / --no-global drop their stage from the log, --no-reproj zeroes the
+    reprojection loss everywhere (and drops the final BA), --method barf is one joint stage, cf-nerf has no window
+    BA and no reprojection term."""
     _, base, _ = _run(tmp_path, capsys, data, "base")
     assert {"init", "track", "window", "global", "post"} <= _stages(base)
     # the paper's L_rp is off by default (reproj_weight 0); switched on, it is logged, and --no-reproj zeroes it
     _, rp, _ = _run(tmp_path, capsys, data, "rp", "--set=reproj_weight=0.3")
-    assert any(e["reproj"] > 0 for e in rp) and all(e["reproj"] == 0 for e in base)
+    assert any(e["reproj"] > 0 for e in rp) and all(e["reproj"] == 0 for e in _losses(base))
     for flag, gone in (("--no-tracking", "track"), ("--no-window", "window"), ("--no-global", "global")):
         _, log, _ = _run(tmp_path, capsys, data, flag[2:], flag)
         assert gone not in _stages(log) and _stages(log) | {gone} == _stages(base), (flag, _stages(log))
     _, log, _ = _run(tmp_path, capsys, data, "noreproj", "--no-reproj", "--set=reproj_weight=0.3")
-    assert _stages(log) == _stages(base) and all(e["reproj"] == 0 for e in log)
+    # no correspondence term at all: no final bundle adjustment either (nor its field refit)
+    assert _stages(log) == _stages(base) - {"polish", "refit"} and all(e["reproj"] == 0 for e in _losses(log))
     _, log, tj = _run(tmp_path, capsys, data, "barf", "--method", "barf")
     assert _stages(log) == {"barf"} and tj["ctnerf"]["method"] == "barf"
     _, log, _ = _run(tmp_path, capsys, data, "cfnerf", "--method", "cf-nerf")
-    assert "window" not in _stages(log) and all(e["reproj"] == 0 for e in log)
+    assert "window" not in _stages(log) and all(e["reproj"] == 0 for e in _losses(log))
 
 
 def test_start_flags(data, tmp_path, capsys):
@@ -77,8 +84,11 @@ def test_start_flags(data, tmp_path, capsys):
     _, log, _ = _run(tmp_path, capsys, data, "pnp", "--track-init", "pnp")
     inits = [e["init"] for e in log if e["stage"] == "track"]
     assert sum(s.startswith("pnp") for s in inits) >= 3, inits
-    _, _, fixed = _run(tmp_path, capsys, data, "fixed", "--init-rot", "fixed", "--max-frames", "4")
-    _, _, ess = _run(tmp_path, capsys, data, "ess", "--init-rot", "essential", "--max-frames", "4")
+    # (without the final bundle adjustment, which would correct the fixed start: 8.7 deg with it)
+    _, _, fixed = _run(tmp_path, capsys, data, "fixed", "--init-rot", "fixed", "--max-frames", "4",
+                       "--set=polish_iters=0")
+    _, _, ess = _run(tmp_path, capsys, data, "ess", "--init-rot", "essential", "--max-frames", "4",
+                     "--set=polish_iters=0")
     rel = lambda tj: float(rotation_error_deg(_c2w(tj)[0, :3, :3], _c2w(tj)[1, :3, :3]))  # noqa: E731
     assert rel(fixed) < 3.0 and abs(rel(ess) - 12.0) < 2.0, (rel(fixed), rel(ess))
 

@@ -374,6 +374,8 @@ def test_bundle_adjust_converges_to_known_poses_and_points(outliers):
     rot = rotation_error_deg(P[:, :3, :3], gt[:, :3, :3])
     s = (P[1:, :3, 3] * gt[1:, :3, 3]).sum() / (P[1:, :3, 3] ** 2).sum()  # the free scale, about frame 0
     assert torch.equal(out[0], start[0])  # the gauge frame never moves
+    none, _, empty = bundle_adjust(T, torch.zeros(len(f), dtype=torch.bool), pts, start, K.expand(5, 3, 3), fixed=0)
+    assert torch.equal(none, start) and empty["obs"] == 0 and empty["steps"] == 0  # no observations: no change
     assert rotation_error_deg(start.numpy()[:, :3, :3], gt[:, :3, :3]).max() > 0.5  # the start is off
     assert info["cost"][1] < info["cost"][0]
     if outliers:  # the minimum of the Huber cost, the one the true poses lead to, far from least squares'

@@ -714,6 +714,18 @@ def build_tracks(pairs: dict, edges: list, min_len: int = 2) -> Tracks:
                   torch.as_tensor(new_id[label[keep]], dtype=torch.long), int(good.sum()))
 
 
+def _same_track_pairs(ts: torch.Tensor):
+    """Every pair (a, b), a < b, of positions in ``ts`` (track ids sorted so a track's observations are adjacent)
+    that belong to one track, by offset b - a = 1, 2, ...  -> (a [P], b [P]) long."""
+    A_, B_ = [torch.zeros(0, dtype=torch.long)], [torch.zeros(0, dtype=torch.long)]
+    for k in range(1, int(torch.bincount(ts).max()) if len(ts) else 1):
+        a = torch.arange(len(ts) - k)
+        a = a[ts[a] == ts[a + k]]
+        A_.append(a)
+        B_.append(a + k)
+    return torch.cat(A_), torch.cat(B_)
+
+
 def triangulate_tracks(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, max_px: float = 3.0,
                        min_angle_deg: float = 1.0, return_inliers: bool = False, return_angle: bool = False):
     """Triangulate every track from its observations in the posed ``frames`` (float64, vectorised over tracks).
@@ -751,14 +763,9 @@ def triangulate_tracks(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fram
     # 1) each track's best-conditioned pair: the two posed observations whose rays are furthest apart
     order = torch.argsort(t, stable=True)  # observations grouped by track
     ts, ds_, us = t[order], d[order], use[order]
-    A_, B_ = [], []
-    for k in range(1, int(torch.bincount(t).max())):
-        a = torch.arange(len(ts) - k)
-        a = a[(ts[a] == ts[a + k]) & us[a] & us[a + k]]
-        A_.append(a)
-        B_.append(a + k)
-    pa = torch.cat(A_) if A_ else torch.zeros(0, dtype=torch.long)
-    pb = torch.cat(B_) if B_ else torch.zeros(0, dtype=torch.long)
+    pa, pb = _same_track_pairs(ts)
+    both = us[pa] & us[pb]
+    pa, pb = pa[both], pb[both]
     wide = (ds_[pa] * ds_[pb]).sum(-1)  # cosine: smaller = wider
     srt = torch.argsort(ts[pa].double() * 4.0 + (wide + 1.0), stable=True)  # by track, widest first
     first = torch.ones(len(srt), dtype=torch.bool)
@@ -932,14 +939,9 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
                         "steps": 0, "cost": [0.0, 0.0], "median_px": [0.0, 0.0], "seconds": 0.0}
     # pairs of observations of one track (including each with itself): where the Schur complement couples poses
     order = torch.argsort(t, stable=True)
-    ts = t[order]
-    pa, pb = [torch.arange(len(ts))], [torch.arange(len(ts))]
-    for k in range(1, int(torch.bincount(t).max()) if len(t) else 1):
-        a = torch.arange(len(ts) - k)
-        a = a[ts[a] == ts[a + k]]
-        pa += [a, a + k]
-        pb += [a + k, a]
-    pa, pb = order[torch.cat(pa)], order[torch.cat(pb)]
+    a, b = _same_track_pairs(t[order])
+    diag = torch.arange(len(t))
+    pa, pb = order[torch.cat([diag, a, b])], order[torch.cat([diag, b, a])]
     keep = var[pa] & var[pb]
     pa, pb = pa[keep], pb[keep]
 

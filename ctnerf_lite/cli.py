@@ -205,7 +205,7 @@ def cmd_run(a) -> int:
     import numpy as np
     import torch
 
-    from ctnerf_lite.ctnerf import run
+    from ctnerf_lite.ctnerf import DENSE_MIN_EIG, run
     from ctnerf_lite.matchers import cached_match, upsample_factor
     from data_tools import load_scene
 
@@ -271,6 +271,11 @@ def cmd_run(a) -> int:
         q, p, c = cached_match(full.images[i], full.images[j], cfg.matcher, cache_dir=cache, **kw)
         return q * sx, p * sx, c
 
+    def dense_matcher(i, j):  # weak links' dense matches (cfg.dense_below, the ladder's last rung)
+        q, p, c = cached_match(full.images[i], full.images[j], "dense", cache_dir=cache,
+                               upsample_below=cfg.match_upsample_below, min_eig=DENSE_MIN_EIG)
+        return q * sx, p * sx, c
+
     def checkpoint(state):
         tmp = ck.with_suffix(".tmp")
         state["fingerprint"] = fingerprint
@@ -289,7 +294,8 @@ def cmd_run(a) -> int:
     np.random.seed(cfg.seed)
     t0 = time.perf_counter()
     try:
-        res = run(scene.images, scene.Ks, cfg, matcher, resume_state=resume_state, checkpoint_fn=checkpoint,
+        res = run(scene.images, scene.Ks, cfg, matcher, dense_matcher=dense_matcher, resume_state=resume_state,
+                  checkpoint_fn=checkpoint,
                   gt_depth=scene.depth, names=scene.names)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the last checkpoint is {ck}; continue with --resume", file=sys.stderr)

@@ -197,6 +197,10 @@ class Config:
     window and global BA have not refined it yet)."""
     defer_retry_every: int = 4
     """Retry the deferred frames after this many further frames were registered (and always before post)."""
+    dense_below: int = 0
+    """Beyond the paper: a new frame's link to its nearest posed predecessor with fewer (but some) verified matches
+    than this also gets dense matches for its losses (DIS optical flow where the image has texture, checked both
+    ways and against the epipolar geometry; the registration checks still judge the sparse ones; 0 = never)."""
     warn_min_matches: int = 25
     """Warn (stderr, report.json) about consecutive registered frames with fewer verified matches than this."""
     test_every: int = 0
@@ -273,7 +277,8 @@ RANGES = {
     "quality_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF), "mv_max_median_px": (0, INF),
     "mv_min_inlier_share": (0, 1), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),
-    "warn_min_matches": (0, 1 << 24), "defer_retry_every": (1, 1 << 16), "test_every": (0, 1 << 16),
+    "warn_min_matches": (0, 1 << 24), "defer_retry_every": (1, 1 << 16), "dense_below": (0, 1 << 24),
+    "test_every": (0, 1 << 16),
     "seed": (0, 2**63 - 1), "threads": (0, 1024),
 }
 #: allowed values of each text field

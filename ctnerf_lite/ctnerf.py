@@ -1058,6 +1058,9 @@ def split_frames(n: int, test_every: int):
     return [i for i in range(n) if i not in test], test
 
 
+DENSE_MIN_EIG = 1e-3  # the texture check of weak links' dense matches (:func:`ctnerf_lite.matchers.match_dense`)
+
+
 def _pair_tensors(q, p, c):
     """numpy matches -> float32 tensors (q [M,2], p [M,2], conf [M])."""
     return tuple(torch.as_tensor(np.asarray(a), dtype=torch.float32) for a in (q, p, c))
@@ -1338,7 +1341,7 @@ class Optimiser:
     (:class:`CFNeRF`, :class:`BARF`) are subclasses that change only what differs.
     """
 
-    def __init__(self, images, K, cfg, matcher, callback=None, gt_depth=None, names=None):
+    def __init__(self, images, K, cfg, matcher, callback=None, gt_depth=None, names=None, dense_matcher=None):
         self.cfg = cfg
         self.dev = torch.device(cfg.device)
         self.images = torch.as_tensor(np.asarray(images), dtype=torch.float32, device=self.dev)
@@ -1349,6 +1352,7 @@ class Optimiser:
             raise ValueError(f"K must be [3,3] or [{self.N},3,3], got {K.shape}")
         self.Ks = torch.as_tensor(self.Ks_np, dtype=torch.float32, device=self.dev)  # [N,3,3]
         self.matcher = matcher
+        self.dense_matcher = dense_matcher or self._dense_on_training_images  # (i, j) -> like matcher; weak links
         self.callback = callback
         self.gt_depth = gt_depth  # diagnostics only (never a training signal)
         self.names = names  # frame labels for warnings (default "frame <index>")
@@ -1361,6 +1365,7 @@ class Optimiser:
         self.near, self.far = cfg.near, cfg.far
         self.train, self.test = split_frames(self.N, cfg.test_every)
         self.pairs: dict = {}  # (i, j) -> (q, p, conf) tensors, i < j
+        self.densified: dict = {}  # (i, j) -> how many of its matches are sparse (those first, then dense ones)
         self.edges: list = []  # [(i, j)] used in the reprojection loss
         self.test_edges: list = []  # edges from held-out frames to training frames (test-time posing only)
         self.init_info: dict = {}  # frame -> how its pose was started
@@ -1390,6 +1395,40 @@ class Optimiser:
         q, p, c = self.pairs[key]
         return (q, p, c) if (i, j) == key else (p, q, c)
 
+    def _dense_on_training_images(self, i: int, j: int):
+        from ctnerf_lite.matchers import match
+
+        im = lambda k: self.images[k].cpu().numpy()  # noqa: E731
+        return match(im(i), im(j), "dense", upsample_below=self.cfg.match_upsample_below, min_eig=DENSE_MIN_EIG)
+
+    def densify(self, i: int, j: int) -> int:
+        """Add dense matches (``dense_matcher``: DIS optical flow, checked both ways and against the epipolar
+        geometry) to pair (i, j)'s sparse ones, which stay first so their keypoints still chain into tracks.
+        They join the losses (tracks, L_rp, epipolar); the registration checks count and judge only the sparse
+        ones (:meth:`sparse_pairs`): dense flow can agree with a wrong pose (measured on synth_weak: judged on
+        its dense matches too, 23 of 30 frames passed at 134 deg).  Once per pair.  -> how many were added."""
+        key = (min(i, j), max(i, j))
+        if key in self.densified or self.cfg.matcher == "dense":
+            return 0
+        q0, p0, c0 = self.pair(*key)
+        q, p, c = select_sparse(*self.dense_matcher(*key), self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed)
+        q, p, c = _pair_tensors(q, p, c)
+        self.pairs[key] = (torch.cat([q0, q]), torch.cat([p0, p]), torch.cat([c0, c]))
+        self.densified[key] = len(q0)
+        self.rel_rot.pop(key, None)
+        self._drawn_from = None  # the concatenated draw buffers hold the old matches
+        return len(q)
+
+    def sparse_pairs(self) -> dict:
+        """The pairs' sparse (keypoint) matches only, without the dense ones of :meth:`densify`: what the
+        registration checks judge a frame by."""
+        return {k: tuple(t[:self.densified[k]] for t in v) if k in self.densified else v for k, v in self.pairs.items()}
+
+    def n_sparse(self, i: int, j: int) -> int:
+        """How many sparse matches pair (i, j) has."""
+        key = (min(i, j), max(i, j))
+        return self.densified.get(key, len(self.pair(i, j)[0]))
+
     def add_edges(self, i: int, into: list | None = None, wide: bool = False):
         """Edges from frame i to posed training frames, following cfg.edges (appended to ``into``, each as (a, b)
         with a < b).  ``wide``: the retry ladder's rung, every posed frame (nearest first) with enough matches."""
@@ -1413,6 +1452,8 @@ class Optimiser:
         near = set(prev[-3:])
         for n, k in enumerate(cands):
             q, _, _ = self.pair(k, i)
+            if n == 0 and 0 < len(q) < self.cfg.dense_below and self.densify(k, i):
+                q, _, _ = self.pair(k, i)  # a weak link to the nearest posed frame: dense matches join
             if (k, i) in have:
                 continue
             if n == 0:
@@ -1873,7 +1914,8 @@ class Optimiser:
     def frame_check(self, i: int) -> dict:
         """Frame i's registration record right after tracking: its verified matches to posed frames and their
         median epipolar error under the current poses (:func:`frame_quality`, threshold cfg.defer_sampson_px)."""
-        return frame_quality(self.poses().detach(), self.Ks, self.pairs, [e for e in self.edges if i in e], [i],
+        edges = [e for e in self.edges if i in e]
+        return frame_quality(self.poses().detach(), self.Ks, self.sparse_pairs(), edges, [i],
                              self.cfg.defer_sampson_px, self.cfg.defer_min_matches)[0]
 
     def register(self, i: int, retry: bool = False) -> dict:
@@ -1886,7 +1928,7 @@ class Optimiser:
         rec = {"registered": False, "reason": "no posed frame to match"}
         for rung in rungs:
             self.add_edges(i, wide=rung != "edges")
-            n = sum(len(self.pair(a, i)[0]) for a in self.edges_of(i))
+            n = sum(self.n_sparse(a, i) for a in self.edges_of(i))
             if cfg.defer and n < cfg.defer_min_matches:
                 rec = {"registered": False, "matches": n,
                        "reason": f"only {n} verified matches to posed frames (< {cfg.defer_min_matches}) "
@@ -1954,7 +1996,7 @@ class Optimiser:
         progress = True
         while self.deferred and progress:
             progress = False
-            count = {k: sum(len(self.pair(a, k)[0]) for a in self.active) for k in self.deferred}
+            count = {k: sum(self.n_sparse(a, k) for a in self.active) for k in self.deferred}
             for k in sorted(self.deferred, key=lambda k: -count[k]):
                 rec = self.register(k, retry=True)
                 if not rec["registered"]:
@@ -2082,7 +2124,8 @@ class Optimiser:
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict(), "field_opt": self.field_opt.state_dict(),
-                "poses": self.poses.state_dict(), "pairs": self.pairs, "edges": self.edges, "active": self.active,
+                "poses": self.poses.state_dict(), "pairs": self.pairs, "densified": dict(self.densified),
+                "edges": self.edges, "active": self.active,
                 "test_edges": self.test_edges, "deferred": self.deferred, "since_retry": self.since_retry,
                 "done_frames": self.done_frames, "log": self.log, "stage_count": self.stage_count,
                 "finished": self.finished, "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
@@ -2094,6 +2137,7 @@ class Optimiser:
         self.field_opt.load_state_dict(s["field_opt"])
         self.poses.load_state_dict(s["poses"])
         self.pairs, self.edges, self.active = s["pairs"], [tuple(e) for e in s["edges"]], list(s["active"])
+        self.densified = dict(s.get("densified", {}))
         self._drawn_from = None
         self.test_edges = [tuple(e) for e in s["test_edges"]]
         self.done_frames, self.log, self.stage_count = s["done_frames"], list(s["log"]), s["stage_count"]
@@ -2114,12 +2158,15 @@ class Optimiser:
             edges = [(a, b) for a, b in zip(frames[:-1], frames[1:])]
             for a, b in edges:
                 self.pair(a, b)
-        recs = frame_quality(self.poses().detach(), self.Ks, self.pairs, edges, frames,
+        sparse = self.sparse_pairs()
+        recs = frame_quality(self.poses().detach(), self.Ks, sparse, edges, frames,
                              self.cfg.quality_max_sampson_px, self.cfg.quality_min_matches)
-        recs = multiview_check(recs, self.poses().detach(), self.Ks, self.pairs, self.cfg)
-        recs += [{"frame": int(k), "matches": int(sum(len(self.pair(a, k)[0]) for a in self.active)), "edges": [],
+        recs = multiview_check(recs, self.poses().detach(), self.Ks, sparse, self.cfg)
+        recs += [{"frame": int(k), "matches": int(sum(self.n_sparse(a, k) for a in self.active)), "edges": [],
                   "registered": False, "reason": f"deferred and never registered: {why}"}
                  for k, why in self.deferred.items()]
+        for r in recs:
+            r["dense_edges"] = [a if b == r["frame"] else b for a, b in sorted(self.densified) if r["frame"] in (a, b)]
         return sorted(recs, key=lambda r: r["frame"])
 
     def result(self) -> Result:
@@ -2129,7 +2176,7 @@ class Optimiser:
         reg = [r["frame"] for r in q if r["registered"]]
         for a, b in zip(reg[:-1], reg[1:]):
             self.pair(a, b)  # consecutive registered frames are judged on their own matches
-        warn = chain_warnings(self.poses().detach(), self.Ks, self.pairs, reg, self.cfg.warn_min_matches,
+        warn = chain_warnings(self.poses().detach(), self.Ks, self.sparse_pairs(), reg, self.cfg.warn_min_matches,
                               names=self.names)
         return Result(c2w, self.field, self.log, list(self.train),
                       list(self.test), self.box, self.near, self.far, self.cfg,
@@ -2176,11 +2223,11 @@ def make_optimiser(images, K, cfg, matcher, **kw) -> Optimiser:
 
 
 def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint_fn=None, callback=None,
-        gt_depth=None, progress: bool = True, names: list | None = None) -> Result:
+        gt_depth=None, progress: bool = True, names: list | None = None, dense_matcher=None) -> Result:
     """The whole method: init -> for each frame: track -> window BA -> global BA -> post.
 
     images [N,H,W,3] in [0,1], K [3,3] or per frame [N,3,3], cfg a Config, matcher(i, j) -> (q [M,2], p [M,2],
-    conf [M]).
+    conf [M]); ``dense_matcher`` the same for the dense matches of weak links (default: DIS flow on ``images``).
     ``checkpoint_fn(state)`` is called after every added frame and at the end; ``resume_state`` continues
     from such a state.  ``callback(entry, optimiser)`` is called after every stage.  ``gt_depth``
     [N,H,W] enables the rendered-depth diagnostic in the log (never used for training).  ``names`` label the
@@ -2193,7 +2240,8 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
     if len(train) < cfg.n_init + 1:
         raise ValueError(f"too few frames: {n} given ({len(train)} for training after holding out every "
                          f"{cfg.test_every}th); CT-NeRF needs at least N_init + 1 = {cfg.n_init + 1} training frames")
-    opt = make_optimiser(images, K, cfg, matcher, callback=callback, gt_depth=gt_depth, names=names)
+    opt = make_optimiser(images, K, cfg, matcher, callback=callback, gt_depth=gt_depth, names=names,
+                         dense_matcher=dense_matcher)
     if resume_state is not None:
         opt.load_state_dict(resume_state)
     if opt.finished:

@@ -174,11 +174,16 @@ def _remap_points(field: np.ndarray, x: np.ndarray, y: np.ndarray, **kw) -> np.n
 
 
 def match_dense(img1, img2, stride: int = 1, sigma_px: float = 0.5, epipolar_px: float = 1.0,
-                upsample_below: int = 320, preset: str = "medium"):
-    """DIS optical flow, both directions, forward-backward check, epipolar filter.
+                upsample_below: int = 320, preset: str = "medium", min_eig: float = 0.0):
+    """DIS optical flow, both directions, forward-backward check, texture check, epipolar filter.
 
     Returns matches on a grid of pixel centres (every ``stride`` pixels of the input image):
-    q [M,2], p [M,2], conf [M] = exp(-(fb_error / sigma_px)^2).
+    q [M,2], p [M,2], conf [M] = exp(-(fb_error / sigma_px)^2).  ``min_eig`` > 0: only where img1 has texture
+    in two directions (the structure tensor's smaller eigenvalue, 5x5 window, intensities in [0, 1]): on a plain
+    surface the flow is the smoothness prior's fill-in, consistent both ways yet not a measurement.  Measured at
+    1e-3: lego on white, 25-50 % of a pair's matches were such (0.3-0.7 px off their epipolar lines), 1-5 % remain;
+    the synthetic orbit at 160x120, whose plain walls are planes the fill-in gets right, 8347 -> 1244 matches per
+    pair, within 2 px 95.3 -> 88.7 %.  Off by default; on for the dense matches of weak links (``dense_below``).
     """
     import cv2
 
@@ -204,6 +209,10 @@ def match_dense(img1, img2, stride: int = 1, sigma_px: float = 0.5, epipolar_px:
     p = ps / s
     inside = (p[:, 0] > 0) & (p[:, 0] < W) & (p[:, 1] > 0) & (p[:, 1] < H)
     conf = np.exp(-(fb / sigma_px) ** 2) * inside
+    if min_eig > 0:
+        g = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY)
+        eig = cv2.cornerMinEigenVal(g, 5, 3)  # [H, W]
+        conf = conf * (eig[np.minimum(v.ravel(), H - 1), np.minimum(u.ravel(), W - 1)] > min_eig)
     if epipolar_px > 0:
         qs_, ps_, _ = match_sift(a, b, upsample_below=upsample_below)
         if len(qs_) >= 8:

@@ -137,3 +137,17 @@ def test_dense_matcher_sampson_equals_the_formula():
     Fx1, Ftx2 = x1 @ F.T, x2 @ F
     ref = np.abs((x2 * Fx1).sum(1)) / np.sqrt(Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2)
     assert np.allclose(_sampson(F, q, p), ref, rtol=1e-10)
+
+
+def test_dense_matches_only_where_the_image_has_texture(orbit_small):
+    """A plain grey band across both images: optical flow there is the smoothness prior's fill-in, consistent
+    both ways but not measured, so with the texture check (``min_eig``, on for weak links' dense matches) the dense
+    matcher keeps no match inside it (more than 3 px from its edges: the 5x5 structure tensor sees the edge);
+    without it (the default) it keeps many."""
+    imgs, _, K, c2w = orbit_small
+    a, b = imgs[7].copy(), imgs[8].copy()
+    a[:, 40:100], b[:, 40:100] = 0.5, 0.5
+    inside = lambda q: ((q[:, 0] > 43) & (q[:, 0] < 97)).sum()  # noqa: E731
+    q, _, _ = match(a, b, "dense", epipolar_px=0, min_eig=1e-3)
+    q0, _, _ = match(a, b, "dense", epipolar_px=0)
+    assert inside(q) == 0 and inside(q0) > 1000 and len(q) > 1000, (inside(q), inside(q0), len(q))

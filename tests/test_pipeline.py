@@ -423,3 +423,45 @@ def cv2_rodrigues(r):
     import cv2
 
     return cv2.Rodrigues(np.asarray(r, np.float64))[0]
+
+
+def test_weak_link_gets_dense_matches_once(orbit96):
+    """cfg.dense_below: a new frame whose link to its nearest posed frame has too few sparse matches also gets
+    the dense matcher's; the sparse ones stay first (their keypoints still chain into tracks), only that pair
+    changes, it happens once, and the checkpoint keeps it."""
+    imgs, _, K, _ = orbit96
+    images = imgs[:6]
+    cfg = get_config("smoke", test_every=0, dense_below=40)
+    full = _matcher(images, cfg)
+    calls = []
+
+    def sparse(i, j):  # the link 3-4 is weak: 12 matches; every other pair has all of its own
+        q, p, c = full(i, j)
+        return (q[:12], p[:12], c[:12]) if (i, j) == (3, 4) else (q, p, c)
+
+    def dense(i, j):
+        calls.append((i, j))
+        return match(images[i], images[j], "dense", upsample_below=cfg.match_upsample_below)
+
+    opt = make_optimiser(images, K, cfg, sparse, dense_matcher=dense)
+    opt.active = [0, 1, 2, 3]
+    before = {k: [t.clone() for t in opt.pair(*k)] for k in [(2, 3), (3, 4)]}
+    opt.add_edges(4)
+    assert calls == [(3, 4)] and opt.densified == {(3, 4): 12}
+    q, p, c = opt.pair(3, 4)
+    assert len(q) > 100 and torch.equal(q[:12], before[(3, 4)][0]) and torch.equal(p[:12], before[(3, 4)][1])
+    assert torch.equal(opt.pair(2, 3)[0], before[(2, 3)][0])  # a strong link is left alone
+    assert opt.densify(3, 4) == 0 and calls == [(3, 4)]  # once per pair
+    opt.add_edges(5)  # 4-5 has all its matches (> dense_below): no dense matching
+    assert calls == [(3, 4)]
+    o2 = make_optimiser(images, K, cfg, sparse, dense_matcher=dense)
+    o2.load_state_dict(torch.load(_roundtrip(opt.state_dict()), weights_only=False))
+    assert o2.densified == {(3, 4): 12} and torch.equal(o2.pair(3, 4)[0], q)
+    sp = opt.sparse_pairs()  # what the registration checks judge: the 12 sparse matches alone
+    assert torch.equal(sp[(3, 4)][0], before[(3, 4)][0]) and opt.n_sparse(4, 3) == 12
+    assert sp[(2, 3)] is opt.pairs[(2, 3)]
+    off = make_optimiser(images, K, get_config("smoke", test_every=0), sparse, dense_matcher=dense)
+    off.active = [0, 1, 2, 3]
+    off.add_edges(4)
+    assert calls == [(3, 4)] and not off.densified and len(off.pair(3, 4)[0]) == 12  # dense_below 0: never
+

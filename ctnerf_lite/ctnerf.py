@@ -2073,26 +2073,40 @@ class Optimiser:
     def lm_ba(self, frames: list, name: str) -> dict:
         """The tracks re-triangulated from ``frames`` and their poses and points solved by :func:`bundle_adjust`
         (Levenberg-Marquardt, cfg.polish_iters), with the inlier and Huber thresholds in units of the tracks' noise
-        (:func:`track_noise_px`); the gauge frame stays.  The points restart from the new poses.
-        -> the log entry (stage ``name``)."""
-        cfg, P = self.cfg, self.poses().detach()
+        (:func:`track_noise_px`); the gauge frame stays.  The points restart from the new poses.  Repeated, each
+        round from the last one's poses (new noise, points and inliers), up to cfg.polish_rounds times or until no
+        pose turns by more than cfg.polish_tol_deg.  -> the log entry (stage ``name``): the first round's cost and
+        median residual before, the last round's after, and how far each round turned the poses."""
+        cfg, P0 = self.cfg, self.poses().detach()
         T = build_tracks(self.pairs, self.edges)
         entry = {"frame": self.N - 1 if name == "polish" else max(frames), "stage": name, "iterations": 0,
                  "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}
         if len(frames) >= 2 and T.n:
-            sigma = track_noise_px(T, P, self.Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
-            X, valid, inl = triangulate_tracks(T, P, self.Ks, frames, min(max(cfg.polish_inlier_sigma * sigma, 0.5),
-                                                                          cfg.track_max_px),
-                                               cfg.track_min_angle_deg, return_inliers=True)
             fixed = self.gauge_frame if self.gauge_frame in frames else frames[0]
-            c2w, _, info = bundle_adjust(T, valid[T.track] & inl, X, P, self.Ks, fixed, cfg.polish_iters,
-                                         max(cfg.polish_huber_sigma * sigma, 0.1))
-            info["sigma_px"] = round(sigma, 4)
-            moved = rotation_error_deg(c2w[frames, :3, :3].numpy(), P[frames, :3, :3].double().numpy())
+            P, rounds = P0, []
+            for _ in range(cfg.polish_rounds):
+                sigma = track_noise_px(T, P, self.Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
+                max_px = min(max(cfg.polish_inlier_sigma * sigma, 0.5), cfg.track_max_px)
+                X, valid, inl = triangulate_tracks(T, P, self.Ks, frames, max_px, cfg.track_min_angle_deg,
+                                                   return_inliers=True)
+                c2w, _, info = bundle_adjust(T, valid[T.track] & inl, X, P, self.Ks, fixed, cfg.polish_iters,
+                                             max(cfg.polish_huber_sigma * sigma, 0.1))
+                turn = rotation_error_deg(c2w[frames, :3, :3].numpy(), P[frames, :3, :3].double().numpy())
+                rounds.append({**info, "sigma_px": round(sigma, 4), "turn": float(turn.max())})
+                P = c2w.float()
+                if turn.max() <= cfg.polish_tol_deg:
+                    break
+            moved = rotation_error_deg(P[frames, :3, :3].double().numpy(), P0[frames, :3, :3].double().numpy())
             for k in frames:
-                self.poses.set(k, c2w[k])
-            entry.update(info, iterations=info["steps"], moved_deg_max=round(float(moved.max()), 4),
-                         moved_deg_mean=round(float(moved.mean()), 4))
+                self.poses.set(k, P[k])
+            last = rounds[-1]
+            entry.update(last, iterations=sum(r["steps"] for r in rounds), steps=sum(r["steps"] for r in rounds),
+                         cost=[rounds[0]["cost"][0], last["cost"][1]],
+                         median_px=[rounds[0]["median_px"][0], last["median_px"][1]],
+                         seconds=round(sum(r["seconds"] for r in rounds), 2), rounds=len(rounds),
+                         round_turn_deg=[round(r["turn"], 4) for r in rounds],
+                         moved_deg_max=round(float(moved.max()), 4), moved_deg_mean=round(float(moved.mean()), 4))
+            entry.pop("turn")
         self.log.append(entry)
         self.stage_count += 1
         if self.callback:

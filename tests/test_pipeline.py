@@ -59,6 +59,34 @@ def test_smoke_recovers_12_frames(orbit96):
     assert res.log[-1]["frame"] == 7 and res.log[-1]["stage"] in ("track_test", "test_time")
     polish = res.log[stages.index("polish")]
     assert polish["frames"] == 11 and polish["cost"][1] < polish["cost"][0] and polish["moved_deg_max"] > 0
+    turns = polish["round_turn_deg"]  # rounds until none turns a pose by more than polish_tol_deg
+    assert len(turns) == polish["rounds"] <= cfg.polish_rounds
+    assert turns[-1] <= cfg.polish_tol_deg < min(turns[:-1], default=1.0) or polish["rounds"] == cfg.polish_rounds
+
+
+def test_polish_rounds_reach_a_fixed_point(orbit96):
+    """The final BA's rounds (noise, points and inliers re-estimated from the last round's poses) stop where one
+    more round turns no pose by more than polish_tol_deg; a single round (polish_rounds=1) stops short of it."""
+    from ctnerf_lite.ctnerf import rotation_error_deg
+
+    imgs, _, K, c2w = orbit96
+    cfg = get_config("smoke", test_every=0, polish_iters=0)
+    images = imgs[:10]
+    base = make_optimiser(images, K, cfg, _matcher(images, cfg))
+    base.fit()
+    frames = list(base.active)
+    for rounds in (1, cfg.polish_rounds):
+        o = base.fork(polish_iters=100, polish_rounds=rounds)
+        entry = o.lm_ba(frames, "polish")
+        assert entry["rounds"] <= rounds and entry["cost"][1] < entry["cost"][0]
+        P = o.poses().detach().double().numpy()
+        again = o.fork(polish_rounds=1)
+        again.lm_ba(frames, "polish")
+        turn = rotation_error_deg(again.poses().detach().double().numpy()[frames, :3, :3], P[frames, :3, :3]).max()
+        if rounds > 1:
+            assert entry["rounds"] < rounds and turn <= cfg.polish_tol_deg, (entry["round_turn_deg"], turn)
+        else:
+            assert turn > cfg.polish_tol_deg, turn  # measured: one round leaves the next one work to do
 
 
 def test_resume_is_exact_and_finished_runs_are_not_redone(orbit96):

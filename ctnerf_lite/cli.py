@@ -271,7 +271,7 @@ def cmd_run(a) -> int:
         q, p, c = cached_match(full.images[i], full.images[j], cfg.matcher, cache_dir=cache, **kw)
         return q * sx, p * sx, c
 
-    def dense_matcher(i, j):  # weak links' dense matches (cfg.dense_below, the ladder's last rung)
+    def dense_matcher(i, j):  # weak links' dense matches (cfg.dense_below), texture-checked
         q, p, c = cached_match(full.images[i], full.images[j], "dense", cache_dir=cache,
                                upsample_below=cfg.match_upsample_below, min_eig=DENSE_MIN_EIG)
         return q * sx, p * sx, c
@@ -295,8 +295,7 @@ def cmd_run(a) -> int:
     t0 = time.perf_counter()
     try:
         res = run(scene.images, scene.Ks, cfg, matcher, dense_matcher=dense_matcher, resume_state=resume_state,
-                  checkpoint_fn=checkpoint,
-                  gt_depth=scene.depth, names=scene.names)
+                  checkpoint_fn=checkpoint, gt_depth=scene.depth, names=scene.names)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the last checkpoint is {ck}; continue with --resume", file=sys.stderr)
         return 130

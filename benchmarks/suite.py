@@ -9,8 +9,10 @@
 Each case runs ``ctnerf-lite run`` as a subprocess (its own wall time and peak RSS, measured by wait4) and,
 when pycolmap is installed (``pip install -e '.[bench]'``), COLMAP on the same images at the same resolution
 with the same intrinsics.  Prints one markdown table (worst case beside the mean) and writes ``suite.csv``
-and ``suite.json`` in ``--out``.  Results of a case are reused when its command is unchanged (``--fresh``
-reruns).  A default is chosen on this table, never on one scene.
+and ``suite.json`` in ``--out``.  "depth err." is the median over frames of ``depth_err_matched`` after each
+frame's global BA (the field's rendered depth at matched pixels against the exact depth: synthetic cases only).
+Results of a case are reused when its command is unchanged (``--fresh`` reruns).  A default is chosen on this
+table, never on one scene.
 
 Add a case: append a ``Case`` to ``CASES`` (a shared folder with its reading options, or a synthetic
 sequence: trajectory, variant, frames, size, seed) -- nothing else changes.
@@ -126,7 +128,7 @@ def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads
     if done.is_file() and not fresh:
         old = json.loads(done.read_text())
         if old.get("command") == row["command"] and (old.get("colmap_registered") is not None or not colmap):
-            return old
+            return {"depth_err": depth_error(run_dir), **old}
     if not run_missing:
         return {**row, "status": "not run yet"}
     if run_dir.exists():
@@ -150,6 +152,7 @@ def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads
                    rot_mean=met.get("rot_mean_deg"), rot_median=met.get("rot_median_deg"),
                    trans_rel=met.get("trans_rel"), rot_max=met.get("rot_max_deg"))
         row["status"] = "ok" if row["exit"] == 0 else f"exit {row['exit']}"
+        row["depth_err"] = depth_error(run_dir)
         if (row["registered"] or 0) < 3:  # a failed reconstruction has no error to report, only its failure
             row.update(rot_mean_all=row["rot_mean"], rot_mean=None, rot_median=None, trans_rel=None)
     else:
@@ -215,6 +218,17 @@ def rescore(c: Case, row: dict, preset: str, out: Path, tag: str = "") -> dict:
     return row
 
 
+def depth_error(run_dir: Path):
+    """Median over the frames' global-BA log entries of ``depth_err_matched`` (the field's rendered depth at matched
+    pixels against the ground truth, relative); None without ground-truth depth."""
+    log = run_dir / "log.jsonl"
+    if not log.is_file():
+        return None
+    e = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    v = [x["depth_err_matched"] for x in e if x.get("stage") == "global" and "depth_err_matched" in x]
+    return float(np.median(v)) if v else None
+
+
 def _estimated(run_dir: Path):
     """The run's poses (OpenCV c2w, NaN for frames it did not register) from its transforms.json."""
     t = run_dir / "transforms.json"
@@ -237,11 +251,12 @@ def _f(v, fmt="{:.2f}"):
 
 def table(rows: list) -> str:
     head = ("| case | what | frames | size | registered | rot. mean / median (°) | centre err. | wall | peak RSS "
-            "| COLMAP registered | COLMAP rot. mean / median (°) | COLMAP centre err. | ours on COLMAP's frames (°) |")
-    lines = [head, "|" + "---|" * 13]
+            "| depth err. | COLMAP registered | COLMAP rot. mean / median (°) | COLMAP centre err. "
+            "| ours on COLMAP's frames (°) |")
+    lines = [head, "|" + "---|" * 14]
     for r in rows:
         if "rot_mean" not in r and "registered" not in r:
-            lines.append(f"| {r['case']} | {r['what']} | | | {r.get('status')} | | | | | | | | |")
+            lines.append(f"| {r['case']} | {r['what']} | | | {r.get('status')} | | | | | | | | | |")
             continue
         reg = f"{r.get('registered')}/{r.get('frames')}"
         if r.get("rot_mean_all") is not None and r.get("registered") != r.get("frames"):
@@ -252,6 +267,7 @@ def table(rows: list) -> str:
             f"| {r['case']} | {r['what']} | {r.get('frames')} | {r.get('size')} | {reg} | "
             f"{_f(r.get('rot_mean'))} / {_f(r.get('rot_median'))} | {_f(r.get('trans_rel'), '{:.2%}')} | "
             f"{_f(r.get('wall_s'), '{:.0f} s')} | {_f(r.get('peak_rss_mb'), '{:.0f} MB')} | "
+            f"{_f(r.get('depth_err'), '{:.1%}')} | "
             f"{'—' if r.get('colmap_registered') is None else str(r['colmap_registered']) + '/' + str(r['frames'])} | "
             f"{_f(r.get('colmap_rot_mean'))} / {_f(r.get('colmap_rot_median'))} | "
             f"{_f(r.get('colmap_trans_rel'), '{:.2%}')} | {_f(r.get('rot_mean_on_colmap_frames'))} |")

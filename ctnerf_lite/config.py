@@ -47,6 +47,12 @@ class Config:
     """Far bound of z-depth in the run's units."""
     box_radius: float = 3.0
     """Half-size of the field's box in the run's units, centred one unit in front of the first camera."""
+    spacing: str = "auto"
+    """How rays sample depth between near and far: 'inverse' (equal steps in 1/z), 'log' (equal steps in log z) or
+    'auto' (log with the configured scene bounds, inverse with an object box; chosen on the suite, see README)."""
+    contract: bool = False
+    """Scene contraction: the space outside the box is squeezed into an outer shell of the field (mip-NeRF 360),
+    so a background beyond the box gets a depth; False: no density outside the box."""
     bounds: str = "auto"
     """'fixed' (near, far, box_radius as set) or 'auto' (a tight box when the first frames see a compact object)."""
     batch_rays: int = 512
@@ -289,7 +295,8 @@ RANGES = {
     "seed": (0, 2**63 - 1), "threads": (0, 1024),
 }
 #: allowed values of each text field
-CHOICES = {"field": ("triplane", "mlp"), "bounds": ("fixed", "auto"), "matcher": ("sift", "dense", "lightglue", "roma"),
+CHOICES = {"field": ("triplane", "mlp"), "spacing": ("inverse", "log", "auto"), "bounds": ("fixed", "auto"),
+           "matcher": ("sift", "dense", "lightglue", "roma"),
            "method": ("ctnerf", "barf", "cf-nerf"), "edges": ("neighbors", "near", "loop"),
            "track_init": ("previous", "pnp", "best"), "init_rot": ("fixed", "essential"), "device": ("cpu", "cuda")}
 

@@ -363,10 +363,12 @@ def make_field(cfg) -> nn.Module:
 
 
 def sample_depths(n_rays: int, n_samples: int, near, far, stratified: bool = True, generator=None,
-                  device=None) -> torch.Tensor:
-    """z-depths along each ray, evenly spaced in inverse depth ('inverse range [1, 0)') with jitter.
+                  device=None, spacing: str = "inverse") -> torch.Tensor:
+    """z-depths along each ray between near and far, one per equal step (jittered within it when stratified).
 
-    near, far: floats or tensors [R].  -> t [R, S], increasing.
+    spacing 'inverse': equal steps in inverse depth (fine near the camera, coarse far away: the step at z is
+    z^2 (1/near - 1/far) / S); 'log': equal steps in log depth (the same relative step z ln(far/near) / S at
+    every depth).  near, far: floats or tensors [R].  -> t [R, S], increasing.
     """
     s = (torch.arange(n_samples, device=device, dtype=torch.float32) + 0.5)[None].expand(n_rays, n_samples)
     if stratified:
@@ -374,6 +376,8 @@ def sample_depths(n_rays: int, n_samples: int, near, far, stratified: bool = Tru
     s = s / n_samples
     near = torch.as_tensor(near, dtype=torch.float32, device=device).reshape(-1, 1)
     far = torch.as_tensor(far, dtype=torch.float32, device=device).reshape(-1, 1)
+    if spacing == "log":
+        return near * (far / near) ** s
     return 1.0 / (1.0 / near * (1 - s) + 1.0 / far * s)
 
 
@@ -398,13 +402,27 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, dnorm: to
 
 @dataclass
 class SceneBox:
-    """Maps world points into the field's normalised coordinates: (x - center) / radius."""
+    """Maps world points into the field's normalised coordinates [-1, 1]^3.
+
+    Without contraction: y = (x - center) / radius, and the field has no density where |y| > 1.  With
+    ``contract`` (mip-NeRF 360's scene contraction in its L-infinity form, as grid fields use it): the box fills
+    the inner ``inner`` of the cube and all of the space outside it is squeezed into the shell beyond, so a wall or
+    a sky behind the box still gets a depth (a point at n box radii lands at inner + (1 - inner)(1 - 1/n)).
+    """
 
     center: torch.Tensor  # [3]
     radius: float
+    contract: bool = False
+    inner: float = 0.75
+    spacing: str = "inverse"  # how rays through this box sample depth: see sample_depths
 
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.center.to(x)) / self.radius
+        y = (x - self.center.to(x)) / self.radius  # [..., 3]
+        if not self.contract:
+            return y
+        n = y.abs().amax(-1, keepdim=True).clamp_min(1e-9)  # L-infinity norm [..., 1]
+        outer = (self.inner + (1 - self.inner) * (1 - 1 / n)) * y / n
+        return torch.where(n <= 1, self.inner * y, outer)
 
 
 def bounds_from_depth(depths, c2w, K, margin: float = 1.05, step: int = 4):
@@ -436,7 +454,7 @@ def bounds_from_depth(depths, c2w, K, margin: float = 1.05, step: int = 4):
 def render_rays(field: nn.Module, o: torch.Tensor, d: torch.Tensor, box: SceneBox, near, far, n_samples: int,
                 alpha=None, stratified: bool = True, white_bg: bool = False, generator=None) -> dict:
     """Render rays o [R,3], d [R,3] (camera-z of d = 1) -> rgb [R,3], depth [R], opacity [R], weights, t."""
-    t = sample_depths(len(o), n_samples, near, far, stratified, generator, o.device).to(o.dtype)  # [R, S]
+    t = sample_depths(len(o), n_samples, near, far, stratified, generator, o.device, box.spacing).to(o.dtype)  # [R, S]
     x = o[:, None] + t[..., None] * d[:, None]  # [R, S, 3]
     dnorm = d.norm(dim=-1)
     dirs = (d / dnorm[:, None])[:, None].expand_as(x)
@@ -1361,7 +1379,7 @@ class Optimiser:
         self.field = make_field(cfg).to(self.dev)
         self.field_opt = torch.optim.Adam(self.field.parameters(), cfg.lr_field)
         self.poses = Poses(self.N).to(self.dev)
-        self.box = SceneBox(torch.tensor([0.0, 0.0, 1.0]), cfg.box_radius)
+        self.box = SceneBox(torch.tensor([0.0, 0.0, 1.0]), cfg.box_radius, cfg.contract, spacing=self.spacing(False))
         self.near, self.far = cfg.near, cfg.far
         self.train, self.test = split_frames(self.N, cfg.test_every)
         self.pairs: dict = {}  # (i, j) -> (q, p, conf) tensors, i < j
@@ -1490,6 +1508,13 @@ class Optimiser:
         """The frames that share an edge with frame i (nearest first)."""
         nb = {a if b == i else b for a, b in (self.edges if edges is None else edges) if i in (a, b)}
         return sorted(nb, key=lambda k: (abs(k - i), -k))
+
+    def spacing(self, object_box: bool) -> str:
+        """Depth spacing of the rays: cfg.spacing, 'auto' resolved to 'log' for the configured scene bounds (a
+        room: fine steps far away as well as near) and 'inverse' for an object box (see README, levers)."""
+        if self.cfg.spacing != "auto":
+            return self.cfg.spacing
+        return "inverse" if object_box else "log"
 
     # ------------------------------------------------------------------ losses
     def alpha_incremental(self):
@@ -1728,7 +1753,8 @@ class Optimiser:
             scale = 1.0 / first[1]
             b = object_bounds(first[3] * scale, cfg.box_radius) if cfg.bounds == "auto" else None
             if b is not None:
-                self.box = SceneBox(torch.tensor(b[0], dtype=torch.float32), b[1])
+                self.box = SceneBox(torch.tensor(b[0], dtype=torch.float32), b[1], cfg.contract,
+                                    spacing=self.spacing(True))
                 self.near, self.far = min(b[2], cfg.far), min(b[3], cfg.far)
                 self.init_info["bounds"] = f"object: box radius {b[1]:.2f} at {np.round(b[0], 2).tolist()}, " \
                                            f"near {self.near:.2f}, far {self.far:.2f}"
@@ -2143,7 +2169,8 @@ class Optimiser:
                 "test_edges": self.test_edges, "deferred": self.deferred, "since_retry": self.since_retry,
                 "done_frames": self.done_frames, "log": self.log, "stage_count": self.stage_count,
                 "finished": self.finished, "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
-                "bounds": (self.box.center, self.box.radius, self.near, self.far), "init_info": self.init_info,
+                "bounds": (self.box.center, self.box.radius, self.near, self.far), "box_spacing": self.box.spacing,
+                "init_info": self.init_info,
                 "config": self.cfg.to_dict()}
 
     def load_state_dict(self, s: dict):
@@ -2156,10 +2183,11 @@ class Optimiser:
         self.test_edges = [tuple(e) for e in s["test_edges"]]
         self.done_frames, self.log, self.stage_count = s["done_frames"], list(s["log"]), s["stage_count"]
         self.finished = s["finished"]
+        self.init_info = dict(s.get("init_info", {}))
         if "bounds" in s:  # (checkpoints before auto bounds keep the configured ones)
             c, r, self.near, self.far = s["bounds"]
-            self.box = SceneBox(c, r)
-        self.init_info = dict(s.get("init_info", {}))
+            spacing = s.get("box_spacing", self.spacing("object" in self.init_info.get("bounds", "")))
+            self.box = SceneBox(c, r, self.cfg.contract, spacing=spacing)
         self.deferred, self.since_retry = dict(s.get("deferred", {})), s.get("since_retry", 0)
         self.gen.set_state(s["gen"])
         torch.set_rng_state(s["torch_rng"])

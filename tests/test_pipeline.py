@@ -306,6 +306,18 @@ def test_object_bounds_only_for_compact_objects():
     assert object_bounds(room, max_radius=3.0) is None
 
 
+def test_auto_spacing_is_log_for_scene_bounds_and_inverse_for_an_object_box():
+    """cfg.spacing 'auto' resolves by the box the run chose; an explicit spacing is kept for either box."""
+    from types import SimpleNamespace
+
+    from ctnerf_lite.ctnerf import Optimiser
+
+    for spacing, object_box, want in [("auto", False, "log"), ("auto", True, "inverse"), ("log", True, "log"),
+                                      ("inverse", False, "inverse")]:
+        fake = SimpleNamespace(cfg=get_config("smoke", spacing=spacing))
+        assert Optimiser.spacing(fake, object_box) == want
+
+
 def test_paper_schedule_flag_sets_every_lever_and_explicit_flags_win():
     from ctnerf_lite.cli import build_parser, config_from_args
     from ctnerf_lite.config import PAPER_SCHEDULE

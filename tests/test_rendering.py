@@ -140,6 +140,16 @@ def test_sample_depths_inverse_depth_spacing():
     assert (ts >= 1.0).all() and (ts <= 10.0).all() and (ts[:, 1:] >= ts[:, :-1]).all()
 
 
+def test_sample_depths_log_spacing():
+    """Equal steps in log depth: consecutive ratios all (far / near)^(1/S), the first at near * ratio^(1/2)."""
+    t = sample_depths(2, 16, 0.5, 8.0, stratified=False, spacing="log")
+    ratio = 16.0 ** (1 / 16)
+    assert torch.allclose(t[:, 1:] / t[:, :-1], torch.full((2, 15), ratio), atol=1e-5)
+    assert torch.allclose(t[:, 0], torch.full((2,), 0.5 * ratio ** 0.5), atol=1e-6)
+    ts = sample_depths(1000, 8, 0.5, 8.0, stratified=True, generator=torch.Generator().manual_seed(0), spacing="log")
+    assert (ts >= 0.5).all() and (ts <= 8.0).all() and (ts[:, 1:] >= ts[:, :-1]).all()
+
+
 def test_volume_rendering_of_a_slab_is_analytic():
     """Constant density sigma between z0 and z1: opacity 1 - exp(-sigma L), depth E[z | hit]."""
     z0, z1, sig = 2.0, 3.0, 1.7
@@ -215,6 +225,48 @@ def test_rendered_depth_is_z_of_the_first_surface():
     o, d = pixel_rays(uv, torch.eye(4), K)
     r = render_rays(_Wall(), o, d, box, 0.5, 6.0, 256, stratified=False)
     assert torch.allclose(r["depth"], img["depth"][[0, 11, 3], [0, 15, 7]], atol=1e-5)
+
+
+def test_scene_contraction_closed_form():
+    """mip-NeRF 360's contraction (L-infinity form): inside the box y = inner * (x - c) / r; outside, a point at n
+    box radii lands at inner + (1 - inner)(1 - 1/n) along its own direction — continuous at the box, monotone
+    along a ray, and the whole space (to 1e9 radii) inside the cube; without contraction: (x - c) / r."""
+    c = torch.tensor([0.0, 0.0, 1.0])
+    box, plain = SceneBox(c, 2.0, contract=True, inner=0.75), SceneBox(c, 2.0)
+    x = torch.tensor([[1.0, -0.5, 2.0], [0.0, 0.0, 7.0], [8.0, 2.0, 1.0]])  # inside, 3 radii ahead, 4 radii aside
+    want = torch.tensor([[0.375, -0.1875, 0.375], [0.0, 0.0, 0.75 + 0.25 * (2 / 3)], [0.9375, 0.9375 / 4, 0.0]])
+    assert torch.allclose(box.normalise(x), want, atol=1e-6)
+    assert torch.allclose(plain.normalise(x), (x - c) / 2.0)
+    t = torch.cat([torch.zeros(1), torch.logspace(-3, 9, 20001)]).double()[:, None]  # [T, 1]
+    ray = c.double() + t * torch.tensor([0.6, -0.3, 0.74]).double()  # [T, 3]
+    y = box.normalise(ray)
+    n = y.abs().amax(-1)
+    assert (n[1:] - n[:-1] >= -1e-7).all() and n.max() < 1.0
+    edge = box.normalise(c + torch.tensor([[2.0 - 1e-4, 0, 0], [2.0 + 1e-4, 0, 0]]))
+    assert (edge[1] - edge[0]).abs().max() < 1e-3  # continuous where the box ends
+
+
+class _FarWall(torch.nn.Module):
+    """Opaque where the contracted z passes that of world z = 10 (the box: centre 0, radius 4, inner 0.75)."""
+
+    def forward(self, x, d, alpha=None):
+        z_star = 0.75 + 0.25 * (1 - 4 / 10)
+        sigma = torch.where(x[..., 2] > z_star, torch.full_like(x[..., 2], 1e4), torch.zeros_like(x[..., 2]))
+        return torch.ones(*x.shape[:-1], 3), sigma
+
+
+def test_contraction_renders_a_wall_beyond_the_box():
+    """A wall at z = 10, beyond a box of radius 4: with contraction the field can hold it and the camera renders
+    depth 10 (within one sample spacing); read without contraction the same coordinates put it at z = 0.9 * 4."""
+    K = torch.tensor([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]])
+    uv = torch.tensor([[7.5, 5.5], [8.5, 6.5]])  # near the centre: the wall is the contracted-z face there
+    o, d = pixel_rays(uv, torch.eye(4), K)
+    z = render_rays(_FarWall(), o, d, SceneBox(torch.zeros(3), 4.0, contract=True), 0.5, 50.0, 512,
+                    stratified=False)["depth"]
+    spacing = 10.0 ** 2 * (1 / 0.5 - 1 / 50.0) / 511
+    assert (z - 10.0).abs().max() < spacing, z
+    none = render_rays(_FarWall(), o, d, SceneBox(torch.zeros(3), 4.0), 0.5, 50.0, 512, stratified=False)
+    assert (none["depth"] - 3.6).abs().max() < 3.6 ** 2 * (1 / 0.5 - 1 / 50.0) / 511, none["depth"]
 
 
 def test_bounds_from_depth_closed_form():

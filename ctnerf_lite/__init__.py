@@ -17,6 +17,7 @@ from .ctnerf import (
     centre_given_rotation,
     compose_update,
     composite,
+    contract,
     depth_error,
     distortion_loss,
     draw_correspondences,
@@ -54,7 +55,7 @@ __version__ = "0.1.0"
 __all__ = [
     "PAPER_SCHEDULE", "PRESETS", "Config", "default_preset", "get_config", "MLPField", "Optimiser", "Result",
     "Stage", "BARF", "CFNeRF", "make_optimiser",
-    "SceneBox", "Sim3",
+    "SceneBox", "Sim3", "contract",
     "TriPlaneField", "align_sim3", "backproject", "c2f_weights", "compose_update", "composite", "depth_error",
     "distortion_loss", "draw_correspondences", "fit_field", "make_field", "photometric_loss", "pixel_grid",
     "pixel_rays", "pose_errors", "positional_encoding", "project", "psnr", "render_image", "render_rays",

@@ -400,14 +400,22 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, dnorm: to
     return {"rgb": out_rgb, "depth": depth, "opacity": acc, "weights": w}
 
 
+def contract(y: torch.Tensor, inner: float = 0.75) -> torch.Tensor:
+    """mip-NeRF 360's scene contraction in its L-infinity form (as grid fields use it), on box-normalised points
+    y [..., 3]: the box |y| <= 1 maps to the inner ``inner`` of the cube, a point at n > 1 box radii to
+    inner + (1 - inner)(1 - 1/n) along its own direction, so all of space lands inside [-1, 1]^3.  [..., 3]"""
+    n = y.abs().amax(-1, keepdim=True).clamp_min(1e-9)  # L-infinity norm [..., 1]
+    outer = (inner + (1 - inner) * (1 - 1 / n)) * y / n
+    return torch.where(n <= 1, inner * y, outer)
+
+
 @dataclass
 class SceneBox:
     """Maps world points into the field's normalised coordinates [-1, 1]^3.
 
     Without contraction: y = (x - center) / radius, and the field has no density where |y| > 1.  With
-    ``contract`` (mip-NeRF 360's scene contraction in its L-infinity form, as grid fields use it): the box fills
-    the inner ``inner`` of the cube and all of the space outside it is squeezed into the shell beyond, so a wall or
-    a sky behind the box still gets a depth (a point at n box radii lands at inner + (1 - inner)(1 - 1/n)).
+    ``contract`` (:func:`contract`): the box fills the inner ``inner`` of the cube and all of the space outside it
+    is squeezed into the shell beyond, so a wall or a sky behind the box still gets a depth.
     """
 
     center: torch.Tensor  # [3]
@@ -418,11 +426,7 @@ class SceneBox:
 
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
         y = (x - self.center.to(x)) / self.radius  # [..., 3]
-        if not self.contract:
-            return y
-        n = y.abs().amax(-1, keepdim=True).clamp_min(1e-9)  # L-infinity norm [..., 1]
-        outer = (self.inner + (1 - self.inner) * (1 - 1 / n)) * y / n
-        return torch.where(n <= 1, self.inner * y, outer)
+        return contract(y, self.inner) if self.contract else y
 
 
 def bounds_from_depth(depths, c2w, K, margin: float = 1.05, step: int = 4):

@@ -378,6 +378,8 @@ def sample_depths(n_rays: int, n_samples: int, near, far, stratified: bool = Tru
     far = torch.as_tensor(far, dtype=torch.float32, device=device).reshape(-1, 1)
     if spacing == "log":
         return near * (far / near) ** s
+    if spacing != "inverse":
+        raise ValueError(f"sample_depths: spacing must be 'inverse' or 'log', got {spacing!r}")
     return 1.0 / (1.0 / near * (1 - s) + 1.0 / far * s)
 
 

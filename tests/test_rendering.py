@@ -148,6 +148,8 @@ def test_sample_depths_log_spacing():
     assert torch.allclose(t[:, 0], torch.full((2,), 0.5 * ratio ** 0.5), atol=1e-6)
     ts = sample_depths(1000, 8, 0.5, 8.0, stratified=True, generator=torch.Generator().manual_seed(0), spacing="log")
     assert (ts >= 0.5).all() and (ts <= 8.0).all() and (ts[:, 1:] >= ts[:, :-1]).all()
+    with pytest.raises(ValueError, match="spacing must be"):
+        sample_depths(1, 4, 0.5, 8.0, spacing="auto")  # 'auto' is resolved by the run, never passed down
 
 
 def test_volume_rendering_of_a_slab_is_analytic():

@@ -179,6 +179,10 @@ class Config:
     """Verified matches an extra edge to frame i-2 or i-3 needs to be used."""
     min_loop_matches: int = 20
     """Verified matches a loop edge (to an older keyframe) needs to be used."""
+    edge_max_sampson_px: float = 3.0
+    """Beyond the paper: after tracking, drop a new frame's edges (other than to its neighbours in the posed order)
+    whose matches' median Sampson error under its pose is above this (px): false match sets (repetitive texture,
+    symmetric scenes); 0 = keep every edge."""
     track_init: str = "best"
     """Start of tracking: 'previous' (P_{i-1}, the paper), 'pnp' (PnP-RANSAC on rendered depth) or 'best' (PnP or
     the essential-matrix rotation, whichever has the lower epipolar error)."""
@@ -287,6 +291,7 @@ RANGES = {
     "beta_global": (0, 1 << 30), "beta_post": (0, 1 << 30), "lr_field": (1e-9, 1), "lr_pose": (1e-9, 0.1),
     "lr_field_post": (1e-9, 1), "lr_pose_post": (1e-12, 0.1), "c2f_incremental": (0, 1), "c2f_post": (0, 1),
     "lr_pose_track": (1e-9, 0.1), "min_edge_matches": (0, 1 << 24), "min_loop_matches": (0, 1 << 24),
+    "edge_max_sampson_px": (0, INF),
     "quality_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF), "mv_max_median_px": (0, INF),
     "mv_min_inlier_share": (0, 1), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),

@@ -1391,6 +1391,7 @@ class Optimiser:
         self.pairs: dict = {}  # (i, j) -> (q, p, conf) tensors, i < j
         self.densified: dict = {}  # (i, j) -> how many of its matches are sparse (those first, then dense ones)
         self.edges: list = []  # [(i, j)] used in the reprojection loss
+        self.rejected: dict = {}  # (i, j) -> median Sampson px: edges dropped as false match sets (prune_edges)
         self.test_edges: list = []  # edges from held-out frames to training frames (test-time posing only)
         self.init_info: dict = {}  # frame -> how its pose was started
         self.rel_rot: dict = {}  # (a, b) -> the edge's essential-matrix relative rotation [3,3] (or None)
@@ -1782,6 +1783,8 @@ class Optimiser:
         self.update_tracks(init)
         self.done_frames = init[-1] + 1
         self.run_stage(self.init_stage())
+        if sum(len(self.prune_edges(k)) for k in init):  # an init edge that disagrees with the others: out
+            self.update_tracks(init)
 
     def initial_pose(self, i: int, edges=None) -> torch.Tensor:
         """P_i's start (cfg.track_init): 'previous' = P_{i-1} (paper); 'pnp' = PnP-RANSAC against the rendered depth
@@ -1950,6 +1953,35 @@ class Optimiser:
         return frame_quality(self.poses().detach(), self.Ks, self.sparse_pairs(), edges, [i],
                              self.cfg.defer_sampson_px, self.cfg.defer_min_matches)[0]
 
+    @torch.no_grad()
+    def prune_edges(self, i: int) -> list:
+        """Drop frame i's edges whose sparse matches disagree with its current pose: median Sampson error above
+        cfg.edge_max_sampson_px (0: never).  The edges to its neighbours in the posed order are always kept (the
+        chain's own links, which tracking started from).  A match set can pass RANSAC and still belong to another
+        place: repetitive texture or a symmetric scene (measured on synth_repetitive: pairs 2-17, 3-18, 4-19, half
+        a turn apart, 213-309 matches each, 18-27 px off their epipolar lines under the true poses); kept, it pulls
+        the pose, joins wrong tracks and fails the checks of frames whose poses are right.  The dropped edges are
+        kept in ``self.rejected`` with their error (report.json lists them).  -> the dropped edges."""
+        tol = self.cfg.edge_max_sampson_px
+        if tol <= 0 or i not in self.active:
+            return []
+        order = sorted(self.active)
+        n = order.index(i)
+        keep = set(order[max(n - 1, 0):n + 2])
+        P, sparse, out = self.poses().detach(), self.sparse_pairs(), []
+        for e in [e for e in self.edges if i in e]:
+            a, b = e
+            if a in keep and b in keep or e not in sparse or len(sparse[e][0]) == 0:
+                continue
+            q, p, _ = sparse[e]
+            d = float(sampson_px(q, p, P[a], P[b], self.Ks[a], self.Ks[b]).median())
+            if d > tol:
+                self.rejected[e] = round(d, 2)
+                out.append(e)
+        if out:
+            self.edges = [e for e in self.edges if e not in out]
+        return out
+
     def register(self, i: int, retry: bool = False) -> dict:
         """Edges, initial pose and tracking of training frame i, then the check; the retry ladder on failure:
         rung 1 the configured edges (rung skipped on a ``retry``), rung 2 every posed frame.  With cfg.defer off,
@@ -1976,6 +2008,9 @@ class Optimiser:
                                "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}, self)
             if cfg.use_tracking:
                 self.track_frame(i)
+                if self.prune_edges(i):  # false match sets out: track again without their pull
+                    self.update_tracks([k for k in self.active if k != i])
+                    self.track_frame(i)
             if not cfg.defer:
                 return {"registered": True}
             rec = self.frame_check(i)
@@ -2171,7 +2206,7 @@ class Optimiser:
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict(), "field_opt": self.field_opt.state_dict(),
                 "poses": self.poses.state_dict(), "pairs": self.pairs, "densified": dict(self.densified),
-                "edges": self.edges, "active": self.active,
+                "edges": self.edges, "rejected": dict(self.rejected), "active": self.active,
                 "test_edges": self.test_edges, "deferred": self.deferred, "since_retry": self.since_retry,
                 "done_frames": self.done_frames, "log": self.log, "stage_count": self.stage_count,
                 "finished": self.finished, "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
@@ -2185,6 +2220,7 @@ class Optimiser:
         self.poses.load_state_dict(s["poses"])
         self.pairs, self.edges, self.active = s["pairs"], [tuple(e) for e in s["edges"]], list(s["active"])
         self.densified = dict(s.get("densified", {}))
+        self.rejected = dict(s.get("rejected", {}))
         self._drawn_from = None
         self.test_edges = [tuple(e) for e in s["test_edges"]]
         self.done_frames, self.log, self.stage_count = s["done_frames"], list(s["log"]), s["stage_count"]
@@ -2209,12 +2245,15 @@ class Optimiser:
         sparse = self.sparse_pairs()
         recs = frame_quality(self.poses().detach(), self.Ks, sparse, edges, frames,
                              self.cfg.quality_max_sampson_px, self.cfg.quality_min_matches)
-        recs = multiview_check(recs, self.poses().detach(), self.Ks, sparse, self.cfg)
+        kept = {k: v for k, v in sparse.items() if k not in self.rejected}
+        recs = multiview_check(recs, self.poses().detach(), self.Ks, kept, self.cfg)
         recs += [{"frame": int(k), "matches": int(sum(self.n_sparse(a, k) for a in self.active)), "edges": [],
                   "registered": False, "reason": f"deferred and never registered: {why}"}
                  for k, why in self.deferred.items()]
         for r in recs:
             r["dense_edges"] = [a if b == r["frame"] else b for a, b in sorted(self.densified) if r["frame"] in (a, b)]
+            r["rejected_edges"] = [[a if b == r["frame"] else b, px] for (a, b), px in sorted(self.rejected.items())
+                                   if r["frame"] in (a, b)]
         return sorted(recs, key=lambda r: r["frame"])
 
     def result(self) -> Result:

@@ -425,6 +425,42 @@ def test_deferred_frame_is_registered_from_later_frames(orbit96):
     assert err["rot_deg"][4] <= 1.0 and err["rot_mean"] <= 1.0, err["rot_deg"]
 
 
+def test_false_match_set_is_dropped_and_reported(orbit96):
+    """Repetitive texture or a symmetric scene gives a pair matches that pass RANSAC yet belong to another place.
+    Here the loop edge (0, 8) is fed the matches of pair (0, 1) (a rigid, self-consistent set, but 96 deg off):
+    after tracking frame 8 its matches sit far off their epipolar lines, so the edge is dropped, listed with its
+    error, and neither the losses nor the checks see it; with edge_max_sampson_px=0 it stays in."""
+    imgs, _, K, c2w = orbit96
+    images = imgs[:10]
+    cfg = get_config("smoke", test_every=0)
+    full = _matcher(images, cfg)
+
+    def matcher(i, j):
+        return full(0, 1) if (i, j) == (0, 8) else full(i, j)
+
+    o = make_optimiser(images, K, cfg, matcher)
+    o.fit()
+    assert len(o.pair(0, 8)[0]) >= cfg.min_loop_matches  # enough to be taken as a loop edge
+    assert (0, 8) in o.rejected and o.rejected[(0, 8)] > cfg.edge_max_sampson_px, o.rejected
+    assert set(o.rejected) == {(0, 8)}, o.rejected  # no true edge was dropped
+    assert (0, 8) not in o.edges and o.tracks is not None
+    res = o.result()
+    q = {r["frame"]: r for r in res.quality}
+    assert q[8]["registered"] and q[8]["rejected_edges"] == [[0, o.rejected[(0, 8)]]], q[8]
+    assert q[0]["rejected_edges"] == [[8, o.rejected[(0, 8)]]] and q[1]["rejected_edges"] == []
+    assert res.registered == list(range(10)), [(r["frame"], r["reason"]) for r in res.quality]
+    assert pose_errors(res.c2w, c2w[:10])["rot_mean"] <= 1.0
+    state = o.state_dict()  # kept across a resume
+    o2 = make_optimiser(images, K, cfg, matcher)
+    o2.load_state_dict(state)
+    assert o2.rejected == o.rejected
+    keep = make_optimiser(images, K, get_config("smoke", test_every=0, edge_max_sampson_px=0), matcher)
+    keep.initialise()
+    for i in range(keep.done_frames, 9):
+        keep.add_frame(i)
+    assert (0, 8) in keep.edges and not keep.rejected
+
+
 def _project_matches(X, c2w_a, c2w_b, K):
     """Exact matches of points X [M,3] between two cameras (numpy, pixel centres at +0.5 through K)."""
     out = []

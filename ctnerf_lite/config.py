@@ -328,12 +328,12 @@ PRESETS: dict[str, Config] = {
 
 PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", epipolar_weight=0.0,
                       reproj_weight=1.0, bounds="fixed", rot_weight=0.0, tracks=False, ba_weight=0.0, ds_weight=0.0,
-                      polish_iters=0, defer=False)
+                      polish_iters=0, defer=False, edge_max_sampson_px=0.0)
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
 edges only, tracking from P_{i-1}, the first rotations held at identity, no epipolar or relative-rotation term,
-the configured bounds, no tracks / sparse BA / depth supervision / final BA polish, no deferral of failed frames.
-Field-side additions (tri-plane field, distortion loss, matching upsampled below 480 px) stay as the preset has
-them."""
+the configured bounds, no tracks / sparse BA / depth supervision / final BA polish, no deferral of failed frames,
+no pruning of edges.  Field-side additions (tri-plane field, distortion loss, matching upsampled below 480 px) stay
+as the preset has them."""
 
 
 def get_config(name: str = "lite", **overrides) -> Config:

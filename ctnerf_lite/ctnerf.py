@@ -1954,6 +1954,16 @@ class Optimiser:
                              self.cfg.defer_sampson_px, self.cfg.defer_min_matches)[0]
 
     @torch.no_grad()
+    def edge_residuals(self, edges=None) -> dict:
+        """Median Sampson error (px) of each edge's sparse matches under the current poses: {(a, b): px} for
+        ``edges`` (default: every edge in use).  What :meth:`prune_edges` judges an edge by."""
+        P, sparse, out = self.poses().detach(), self.sparse_pairs(), {}
+        for a, b in (self.edges if edges is None else edges):
+            if (a, b) in sparse and len(sparse[(a, b)][0]):
+                q, p, _ = sparse[(a, b)]
+                out[(a, b)] = float(sampson_px(q, p, P[a], P[b], self.Ks[a], self.Ks[b]).median())
+        return out
+
     def prune_edges(self, i: int) -> list:
         """Drop frame i's edges whose sparse matches disagree with its current pose: median Sampson error above
         cfg.edge_max_sampson_px (0: never).  The edges to its neighbours in the posed order are always kept (the
@@ -1968,16 +1978,10 @@ class Optimiser:
         order = sorted(self.active)
         n = order.index(i)
         keep = set(order[max(n - 1, 0):n + 2])
-        P, sparse, out = self.poses().detach(), self.sparse_pairs(), []
-        for e in [e for e in self.edges if i in e]:
-            a, b = e
-            if a in keep and b in keep or e not in sparse or len(sparse[e][0]) == 0:
-                continue
-            q, p, _ = sparse[e]
-            d = float(sampson_px(q, p, P[a], P[b], self.Ks[a], self.Ks[b]).median())
-            if d > tol:
-                self.rejected[e] = round(d, 2)
-                out.append(e)
+        judged = [e for e in self.edges if i in e and not (e[0] in keep and e[1] in keep)]
+        px = self.edge_residuals(judged)
+        out = [e for e, d in px.items() if d > tol]
+        self.rejected.update({e: round(px[e], 2) for e in out})
         if out:
             self.edges = [e for e in self.edges if e not in out]
         return out

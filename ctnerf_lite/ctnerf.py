@@ -1244,6 +1244,41 @@ def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_p
     return out
 
 
+def connected_check(recs: list) -> list:
+    """One reconstruction, not several: the registered frames are split into connected components by the edges
+    between them (each record's ``edges``: the match sets that placed it).  The largest component stays (the
+    earliest on a tie); a frame of any other fails, since its placement relative to the main one came only
+    through frames that failed their checks, which no check of its own can see (measured on synth_repetitive:
+    frames 3-15 and 20-26 registered, joined only through the failed 16-19, and 2.4 deg apart).
+    recs: :func:`frame_quality` records (updated and returned)."""
+    ok = {r["frame"] for r in recs if r["registered"]}
+    root = {k: k for k in ok}
+
+    def find(k):
+        while root[k] != k:
+            root[k] = root[root[k]]
+            k = root[k]
+        return k
+
+    for r in recs:
+        for k in r.get("edges", []):
+            if r["frame"] in ok and k in ok:
+                root[find(r["frame"])] = find(k)
+    comps: dict = {}
+    for k in sorted(ok):
+        comps.setdefault(find(k), []).append(k)
+    if len(comps) < 2:
+        return recs
+    main = max(comps.values(), key=lambda c: (len(c), -c[0]))
+    for r in recs:
+        if r["registered"] and r["frame"] not in main:
+            r.update(registered=False, reason=f"not connected to the main reconstruction (frames {_span(main)}) by "
+                                              f"matches between registered frames: its part (frames "
+                                              f"{_span(comps[find(r['frame'])])}) was placed only through frames "
+                                              f"that failed their checks")
+    return recs
+
+
 def chain_warnings(c2w, Ks, pairs: dict, frames: list, min_matches: int = 25, min_parallax_px: float = 0.5,
                    jump_ratio: float = 5.0, names: list | None = None) -> list:
     """Warnings a user needs about the chain of posed ``frames`` (sorted indices), from the final poses and the
@@ -1971,7 +2006,8 @@ class Optimiser:
         place: repetitive texture or a symmetric scene (measured on synth_repetitive: pairs 2-17, 3-18, 4-19, half
         a turn apart, 213-309 matches each, 18-27 px off their epipolar lines under the true poses); kept, it pulls
         the pose, joins wrong tracks and fails the checks of frames whose poses are right.  The dropped edges are
-        kept in ``self.rejected`` with their error (report.json lists them).  -> the dropped edges."""
+        kept in ``self.rejected`` with their error (report.json lists them); one that a retry adds again and that
+        then agrees (or is a neighbour link by then) leaves it.  -> the dropped edges."""
         tol = self.cfg.edge_max_sampson_px
         if tol <= 0 or i not in self.active:
             return []
@@ -1984,6 +2020,8 @@ class Optimiser:
         self.rejected.update({e: round(px[e], 2) for e in out})
         if out:
             self.edges = [e for e in self.edges if e not in out]
+        for e in self.edges:  # an edge dropped before (under a pose since re-tracked) that is back and agrees now
+            self.rejected.pop(e, None)
         return out
 
     def register(self, i: int, retry: bool = False) -> dict:
@@ -2249,6 +2287,7 @@ class Optimiser:
         sparse = self.sparse_pairs()
         recs = frame_quality(self.poses().detach(), self.Ks, sparse, edges, frames,
                              self.cfg.quality_max_sampson_px, self.cfg.quality_min_matches)
+        recs = connected_check(recs)
         kept = {k: v for k, v in sparse.items() if k not in self.rejected}
         recs = multiview_check(recs, self.poses().detach(), self.Ks, kept, self.cfg)
         recs += [{"frame": int(k), "matches": int(sum(self.n_sparse(a, k) for a in self.active)), "edges": [],

@@ -429,7 +429,8 @@ def test_false_match_set_is_dropped_and_reported(orbit96):
     """Repetitive texture or a symmetric scene gives a pair matches that pass RANSAC yet belong to another place.
     Here the loop edge (0, 8) is fed the matches of pair (0, 1) (a rigid, self-consistent set, but 96 deg off):
     after tracking frame 8 its matches sit far off their epipolar lines, so the edge is dropped, listed with its
-    error, and neither the losses nor the checks see it; with edge_max_sampson_px=0 it stays in."""
+    error, and neither the losses nor the checks see it; with edge_max_sampson_px=0 it stays in.  A dropped edge
+    that is back in use and agrees leaves the list."""
     imgs, _, K, c2w = orbit96
     images = imgs[:10]
     cfg = get_config("smoke", test_every=0)
@@ -454,6 +455,9 @@ def test_false_match_set_is_dropped_and_reported(orbit96):
     o2 = make_optimiser(images, K, cfg, matcher)
     o2.load_state_dict(state)
     assert o2.rejected == o.rejected
+    e = next(e for e in o.edges if 9 in e and 8 not in e)  # frame 9's edge to an earlier, non-neighbour frame
+    o.rejected[e] = 99.0  # as if a retry had added back an edge dropped under an earlier pose
+    assert o.prune_edges(9) == [] and e in o.edges and set(o.rejected) == {(0, 8)}  # it agrees now: not listed
     keep = make_optimiser(images, K, get_config("smoke", test_every=0, edge_max_sampson_px=0), matcher)
     keep.initialise()
     for i in range(keep.done_frames, 9):
@@ -469,6 +473,51 @@ def _project_matches(X, c2w_a, c2w_b, K):
         uv = x @ K.T
         out.append(uv[:, :2] / uv[:, 2:3])
     return out
+
+
+def test_parts_joined_only_through_a_failed_frame_are_not_one_reconstruction():
+    """Exact synthetic chain of 10 cameras with edges i-1 and i-2; frame 5's pose is 3 deg off, so it fails the
+    pairwise check, and the edge that bridges it (4-6) is taken away: frames 0-4 and 6-9 both pass
+    every check of their own, but nothing between registered frames ties them together.  The larger part stays
+    registered; the other fails with the reason; frame 5 keeps its own.  With the bridge 4-6 kept, all of 0-4 and
+    6-9 stay registered; of two parts of equal size the earlier one stays."""
+    from ctnerf_lite.ctnerf import connected_check, frame_quality
+    from data_tools.synth import intrinsics
+
+    rng = np.random.default_rng(5)
+    K = intrinsics(96, 72, 60.0)
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 8], (300, 3))
+    n = 10
+    c2w = np.repeat(np.eye(4)[None], n, 0)
+    c2w[:, 0, 3] = 0.15 * np.arange(n)
+    pairs = {}
+    for a in range(n):
+        for b in (a + 1, a + 2):
+            if b < n:
+                qa, qb = _project_matches(X, c2w[a], c2w[b], K)
+                pairs[(a, b)] = tuple(torch.as_tensor(t, dtype=torch.float32) for t in (qa, qb, np.ones(len(X))))
+    est = c2w.copy()
+    est[5, :3, :3] = cv2_rodrigues([np.radians(3.0), 0, 0])  # a tilt: across the (horizontal) epipolar lines
+    P, Ks = torch.as_tensor(est, dtype=torch.float32), torch.as_tensor(np.repeat(K[None], n, 0), dtype=torch.float32)
+
+    def judge(edges):
+        recs = frame_quality(P, Ks, pairs, edges, list(range(n)), 0.5, 50)
+        return {r["frame"]: r for r in connected_check(recs)}
+
+    bridged = list(pairs)  # 4-6 bridges frame 5
+    r = judge(bridged)
+    assert [k for k in r if r[k]["registered"]] == [0, 1, 2, 3, 4, 6, 7, 8, 9], {k: r[k]["reason"] for k in r}
+    split = [e for e in bridged if e != (4, 6)]
+    r = judge(split)
+    assert [k for k in r if r[k]["registered"]] == [0, 1, 2, 3, 4]
+    assert r[5]["reason"].startswith("pose inconsistent with its matches")
+    for k in (6, 7, 8, 9):
+        assert "not connected to the main reconstruction (frames [0..4] (5))" in r[k]["reason"], r[k]["reason"]
+        assert "[6, 7, 8]" not in r[k]["reason"] and "[6..9] (4)" in r[k]["reason"]
+    r = judge([e for e in split if e[0] != 4 and e[1] != 4])  # 0-3 (4 frames) against 6-9 (4): the earlier
+    assert [k for k in r if r[k]["registered"]] == [0, 1, 2, 3] and "[6..9] (4)" in r[6]["reason"]
+    recs = [{"frame": k, "registered": True, "edges": [k ^ 1]} for k in range(4)]  # 0-1 and 2-3: a tie
+    assert [r["frame"] for r in connected_check(recs) if r["registered"]] == [0, 1]
 
 
 def test_chain_warnings_name_low_matches_no_parallax_and_jumps():

@@ -207,7 +207,7 @@ def rescore(c: Case, row: dict, preset: str, out: Path, tag: str = "") -> dict:
     w = _opt(c.run_args, "--width")
     scene = scene.resized(width=int(w)) if w else scene
     cfg = get_config(preset)
-    q = quality_from_state(state, scene.Ks, cfg.quality_max_sampson_px, cfg.quality_min_matches, cfg=cfg)
+    q = quality_from_state(state, scene.Ks, cfg)
     reg = [r["frame"] for r in q if r["registered"]]
     c2w = compose_update(state["poses"]["base"], state["poses"]["xi"]).detach().double().numpy()
     c2w[sorted(state.get("deferred", {}))] = np.nan  # a deferred frame's pose is only a start, never a result

@@ -855,9 +855,10 @@ def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
 
     The reconstruction is *inconsistent* when, over its frames, the median leave-one-out residual exceeds
     cfg.mv_max_median_px or the median inlier share is below cfg.mv_min_inlier_share: then no frame counts as
-    registered (a wrong reconstruction is reported as failed).  Otherwise a frame fails alone when its residual
-    exceeds both cfg.mv_frame_px and 4x the reconstruction's median.  Frames with fewer than 10 such
-    observations keep their pairwise verdict.  recs: :func:`frame_quality` records (updated and returned).
+    registered (a wrong reconstruction is reported as failed), not even one with too few observations to be judged
+    itself.  Otherwise a frame fails alone when its residual exceeds both cfg.mv_frame_px and 4x the
+    reconstruction's median; frames with fewer than 10 such observations keep their pairwise verdict.
+    recs: :func:`frame_quality` records (updated and returned).
     """
     ok = [r["frame"] for r in recs if r["registered"]]
     if not cfg.mv_check or len(ok) < 3:
@@ -872,15 +873,16 @@ def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
         return recs
     med = float(np.median([mv[k]["mv_median_px"] for k in judged]))
     share = float(np.median([mv[k]["mv_inlier_share"] for k in judged]))
+    bad = med > cfg.mv_max_median_px or share < cfg.mv_min_inlier_share
     for r in recs:
-        if not r["registered"] or r["frame"] not in judged:
+        if not r["registered"]:
             continue
-        if med > cfg.mv_max_median_px or share < cfg.mv_min_inlier_share:
+        if bad:  # an inconsistent reconstruction fails every frame of it, judged by its tracks or not
             r.update(registered=False, reason=f"the reconstruction is multi-view inconsistent: its frames' tracks "
                                               f"reproject {med:.2f} px (median; > {cfg.mv_max_median_px}) from points "
                                               f"triangulated from the other frames, {100 * share:.0f} % within 2 px "
                                               f"(min {100 * cfg.mv_min_inlier_share:.0f} %)")
-        elif r["mv_median_px"] > max(cfg.mv_frame_px, 4 * med):
+        elif r["frame"] in judged and r["mv_median_px"] > max(cfg.mv_frame_px, 4 * med):
             r.update(registered=False, reason=f"multi-view inconsistent: its tracks reproject "
                                               f"{r['mv_median_px']:.2f} px (median) from points triangulated from "
                                               f"the other frames (> {cfg.mv_frame_px} px and 4x the run's "
@@ -1335,20 +1337,28 @@ def chain_warnings(c2w, Ks, pairs: dict, frames: list, min_matches: int = 25, mi
     return out
 
 
-def quality_from_state(state: dict, Ks, max_sampson_px: float = 2.0, min_matches: int = 20, cfg=None) -> list:
-    """:func:`frame_quality` of a checkpoint (``Optimiser.state_dict()``): judge a finished or stopped run again.
+def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, rejected=()) -> list:
+    """The registration verdict of ``frames``: :func:`frame_quality` on the sparse matches of ``edges``
+    (cfg.quality_min_matches, cfg.quality_max_sampson_px), then :func:`connected_check`, then
+    :func:`multiview_check` over the sparse pairs that were not ``rejected`` (cfg.mv_*).  -> the records."""
+    recs = frame_quality(c2w, Ks, sparse, edges, frames, cfg.quality_max_sampson_px, cfg.quality_min_matches)
+    recs = connected_check(recs)
+    kept = {k: v for k, v in sparse.items() if k not in set(rejected)}
+    return multiview_check(recs, c2w, Ks, kept, cfg)
 
-    Ks [N,3,3] (numpy or tensor).  Every processed frame (training and held-out) is judged; with ``cfg`` (a
-    Config) also by :func:`multiview_check`.
-    """
+
+def quality_from_state(state: dict, Ks, cfg) -> list:
+    """:meth:`Optimiser.quality` of a checkpoint (``Optimiser.state_dict()``): judge a finished or stopped run again
+    with the current checks and ``cfg``'s thresholds.  Ks [N,3,3] (numpy or tensor).  Every processed frame
+    (training and held-out) is judged; the deferred ones are listed as never registered."""
     P = state["poses"]
     c2w = compose_update(P["base"], P["xi"]).detach()
     Ks = torch.as_tensor(np.asarray(Ks), dtype=c2w.dtype)
     edges = [tuple(e) for e in state["edges"]] + [tuple(e) for e in state.get("test_edges", [])]
     frames = sorted(set(state["active"]) | {b for _, b in state.get("test_edges", [])})
-    recs = frame_quality(c2w, Ks, state["pairs"], edges, frames, max_sampson_px, min_matches)
-    if cfg is not None:
-        recs = multiview_check(recs, c2w, Ks, state["pairs"], cfg)
+    dens = state.get("densified", {})
+    sparse = {k: tuple(t[:dens[k]] for t in v) if k in dens else v for k, v in state["pairs"].items()}
+    recs = judge_registration(c2w, Ks, sparse, edges, frames, cfg, state.get("rejected", {}))
     recs += [{"frame": int(k), "matches": 0, "edges": [], "registered": False,
               "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
     return sorted(recs, key=lambda r: r["frame"])
@@ -2284,12 +2294,8 @@ class Optimiser:
             edges = [(a, b) for a, b in zip(frames[:-1], frames[1:])]
             for a, b in edges:
                 self.pair(a, b)
-        sparse = self.sparse_pairs()
-        recs = frame_quality(self.poses().detach(), self.Ks, sparse, edges, frames,
-                             self.cfg.quality_max_sampson_px, self.cfg.quality_min_matches)
-        recs = connected_check(recs)
-        kept = {k: v for k, v in sparse.items() if k not in self.rejected}
-        recs = multiview_check(recs, self.poses().detach(), self.Ks, kept, self.cfg)
+        recs = judge_registration(self.poses().detach(), self.Ks, self.sparse_pairs(), edges, frames, self.cfg,
+                                  self.rejected)
         recs += [{"frame": int(k), "matches": int(sum(self.n_sparse(a, k) for a in self.active)), "edges": [],
                   "registered": False, "reason": f"deferred and never registered: {why}"}
                  for k, why in self.deferred.items()]

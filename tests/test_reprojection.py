@@ -439,7 +439,8 @@ def _chain(scales, n_pts=600, seed=0):
 def test_multiview_check_catches_what_pairwise_epipolar_cannot(case):
     """Every pair's epipolar error is 0 in all three cases (the pairwise check passes every frame); the
     leave-one-out multi-view residual passes the exact chain, fails only the last frame when its baseline is
-    doubled, and fails the whole reconstruction when every baseline has its own wrong length."""
+    doubled, and fails the whole reconstruction when every baseline has its own wrong length (every frame of
+    it, even one too thinly tracked to be judged)."""
     from ctnerf_lite.ctnerf import frame_quality, multiview_check
 
     scales = {"exact": [1] * 7, "one frame off": [1] * 6 + [2.0], "all off": [1, 2.0, 0.5, 1.8, 1, 0.4, 2.2]}[case]
@@ -458,6 +459,12 @@ def test_multiview_check_catches_what_pairwise_epipolar_cannot(case):
         assert recs[7]["mv_median_px"] > 3 and recs[7]["reason"].startswith("multi-view inconsistent")
     else:
         assert reg == [] and all("reconstruction is multi-view inconsistent" in r["reason"] for r in recs), recs
+    # frame 7 without its pair in the tracks: too few observations to be judged itself, it keeps its pairwise
+    # verdict in a consistent reconstruction and shares the verdict of an inconsistent one
+    part = {k: v for k, v in pairs.items() if k != (6, 7)}
+    recs = multiview_check(frame_quality(est.float(), Ks.float(), pairs, list(pairs), list(range(8)), 0.5, 50),
+                           est, Ks, part, cfg)
+    assert recs[7]["mv_obs"] < 10 and recs[7]["registered"] == (case != "all off"), recs[7]
     off = get_config("smoke", mv_check=False)
     assert all(r["registered"] for r in multiview_check(
         frame_quality(est.float(), Ks.float(), pairs, list(pairs), list(range(8)), 0.5, 50), est, Ks, pairs, off))

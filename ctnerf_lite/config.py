@@ -117,6 +117,9 @@ class Config:
     many (1 = a single solve)."""
     polish_tol_deg: float = 0.01
     """... stopping after the first round in which no pose turned by more than this (deg)."""
+    polish_max_sampson_px: float = 0.0
+    """Frames that enter that final BA: 0 = those that pass the registration checks before it; above 0, every
+    posed frame whose matches' median epipolar error is below this (px) and that is connected to the main part."""
     polish_huber_sigma: float = 3.0
     """Huber threshold of that final BA in units of the tracks' noise (their median reprojection error, px; at
     least 0.1 px)."""
@@ -283,7 +286,7 @@ RANGES = {
     "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
     "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "ds_angle_deg": (1e-6, 180),
     "track_max_px": (1e-3, INF), "polish_iters": (0, 1 << 20), "polish_field_iters": (0, 1 << 30),
-    "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF),
+    "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_max_sampson_px": (0, INF),
     "polish_huber_sigma": (1e-3, INF), "polish_inlier_sigma": (1e-3, INF),
     "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "match_max_width": (0, 1 << 16),
     "n_init": (2, 1 << 16),

@@ -2183,7 +2183,14 @@ class Optimiser:
         """Beyond the paper: a classical sparse bundle adjustment run to convergence (:meth:`lm_ba`) over the frames
         that pass the registration checks, from the poses post optimisation left; then the field alone is refit
         (:meth:`refit_stage`) so that renders follow the polished poses.  -> the log entry."""
-        frames = [r["frame"] for r in self.quality() if r["registered"] and r["frame"] in self.active]
+        if self.cfg.polish_max_sampson_px > 0:
+            edges = self.edges + self.test_edges
+            recs = connected_check(frame_quality(self.poses().detach(), self.Ks, self.sparse_pairs(), edges,
+                                                 sorted(self.active), self.cfg.polish_max_sampson_px,
+                                                 self.cfg.quality_min_matches))
+        else:
+            recs = self.quality()
+        frames = [r["frame"] for r in recs if r["registered"] and r["frame"] in self.active]
         entry = self.lm_ba(frames, "polish")
         if self.cfg.polish_field_iters > 0:
             self.run_stage(self.refit_stage())

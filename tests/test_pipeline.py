@@ -87,6 +87,18 @@ def test_polish_rounds_reach_a_fixed_point(orbit96):
             assert entry["rounds"] < rounds and turn <= cfg.polish_tol_deg, (entry["round_turn_deg"], turn)
         else:
             assert turn > cfg.polish_tol_deg, turn  # measured: one round leaves the next one work to do
+    # which frames enter it: by default those that pass the registration checks (a frame tilted by 1 deg, about
+    # 1.4 px across its epipolar lines, stays out and keeps its tilt); polish_max_sampson_px=2 lets it in and
+    # the BA brings it back
+    tilted = base.fork(polish_iters=100, polish_field_iters=0)
+    P5 = tilted.poses([5])[0].detach().clone()
+    P5[:3, :3] = P5[:3, :3] @ torch.as_tensor(cv2_rodrigues([np.radians(1.0), 0, 0]), dtype=P5.dtype)
+    tilted.poses.set(5, P5)
+    for tol, n_in in ((0.0, 9), (2.0, 10)):
+        o = tilted.fork(polish_max_sampson_px=tol)
+        assert o.polish()["frames"] == n_in
+        err = pose_errors(o.poses().detach().double().numpy()[frames], c2w[frames])["rot_deg"][5]
+        assert (err < 0.3) if tol else (err > 0.8), (tol, err)
 
 
 def test_resume_is_exact_and_finished_runs_are_not_redone(orbit96):

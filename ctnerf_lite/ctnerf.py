@@ -2181,8 +2181,9 @@ class Optimiser:
 
     def polish(self) -> dict:
         """Beyond the paper: a classical sparse bundle adjustment run to convergence (:meth:`lm_ba`) over the frames
-        that pass the registration checks, from the poses post optimisation left; then the field alone is refit
-        (:meth:`refit_stage`) so that renders follow the polished poses.  -> the log entry."""
+        that pass the registration checks (with cfg.polish_max_sampson_px > 0: every frame within that median
+        epipolar error and connected to the main part), from the poses post optimisation left; then the field alone
+        is refit (:meth:`refit_stage`) so that renders follow the polished poses.  -> the log entry."""
         if self.cfg.polish_max_sampson_px > 0:
             edges = self.edges + self.test_edges
             recs = connected_check(frame_quality(self.poses().detach(), self.Ks, self.sparse_pairs(), edges,

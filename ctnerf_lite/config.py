@@ -120,6 +120,15 @@ class Config:
     polish_max_sampson_px: float = 0.0
     """Frames that enter that final BA: 0 = those that pass the registration checks before it; above 0, every
     posed frame whose matches' median epipolar error is below this (px) and that is connected to the main part."""
+    reregister: bool = True
+    """Before that final BA: active frames that fail the registration checks (a pose gone wrong after it was
+    registered, a part joined only through such a frame) are placed again, one at a time, by PnP-RANSAC on the
+    tracks' points triangulated from the frames that pass, each followed by one round of that BA (incremental
+    SfM's registration, run once more at the end); kept only when the checks then register more frames."""
+    reregister_min_inliers: int = 12
+    """PnP inliers (2 px) a frame needs to be placed again by that re-registration."""
+    reregister_iters: int = 20
+    """Levenberg-Marquardt iterations of the sparse BA after each frame it places (the final BA converges after)."""
     polish_huber_sigma: float = 3.0
     """Huber threshold of that final BA in units of the tracks' noise (their median reprojection error, px; at
     least 0.1 px)."""
@@ -288,6 +297,7 @@ RANGES = {
     "track_max_px": (1e-3, INF), "polish_iters": (0, 1 << 20), "polish_field_iters": (0, 1 << 30),
     "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_max_sampson_px": (0, INF),
     "polish_huber_sigma": (1e-3, INF), "polish_inlier_sigma": (1e-3, INF),
+    "reregister_min_inliers": (4, 1 << 30), "reregister_iters": (1, 1 << 20),
     "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "match_max_width": (0, 1 << 16),
     "n_init": (2, 1 << 16),
     "n_window": (1, 1 << 16), "beta_init": (0, 1 << 30), "beta_track": (0, 1 << 30), "beta_window": (0, 1 << 30),
@@ -331,7 +341,7 @@ PRESETS: dict[str, Config] = {
 
 PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", epipolar_weight=0.0,
                       reproj_weight=1.0, bounds="fixed", rot_weight=0.0, tracks=False, ba_weight=0.0, ds_weight=0.0,
-                      polish_iters=0, defer=False, edge_max_sampson_px=0.0)
+                      polish_iters=0, reregister=False, defer=False, edge_max_sampson_px=0.0)
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
 edges only, tracking from P_{i-1}, the first rotations held at identity, no epipolar or relative-rotation term,
 the configured bounds, no tracks / sparse BA / depth supervision / final BA polish, no deferral of failed frames,

@@ -2174,10 +2174,62 @@ class Optimiser:
         self.update_tracks(self.active)
         self.run_stage(self.post_stage())
         if self.uses_correspondences and self.cfg.tracks and self.cfg.polish_iters > 0:
+            if self.cfg.reregister:
+                self.reregister()
             self.polish()
         for i in self.test:  # test-time pose optimisation against the final field
             self.pose_test_frame(i, alpha=None)
         self.finished = True
+
+    def reregister(self) -> dict:
+        """Beyond the paper: incremental SfM's registration run once more, at the end.  A frame can pass its check
+        when it is registered and fail later, once other frames moved it (lego: frame 13 at 0.2 px when tracked,
+        6.3 px at the end, and the 11 frames placed after it only through it).  Every active frame that fails the
+        checks is placed again, from scratch, on the frames that pass: the next best one (most observations of
+        tracks triangulated from the placed frames) by PnP-RANSAC (:func:`pnp_init`, >= cfg.reregister_min_inliers
+        inliers), then one short round of sparse BA over the placed frames (:meth:`lm_ba`, cfg.reregister_iters),
+        until none is left that PnP can place.  The checks then judge again; when they register fewer frames than
+        before, every pose goes back to where it was.  -> the log entry (stage ``reregister``: the frames placed,
+        registered before / after, kept)."""
+        cfg = self.cfg
+        before = [r["frame"] for r in self.quality() if r["registered"]]
+        todo = sorted(k for k in self.active if k not in before)
+        entry = {"frame": self.N - 1, "stage": "reregister", "iterations": 0, "photo": float("nan"),
+                 "reproj": float("nan"), "seconds": 0.0, "candidates": list(todo), "placed": [],
+                 "registered": [len(before), len(before)], "kept": False}
+        if len(before) >= 2 and todo:
+            t0, P0, info0 = time.perf_counter(), self.poses().detach().clone(), dict(self.init_info)
+            T, placed = build_tracks(self.pairs, self.edges), list(before)
+            while todo:
+                X, valid = triangulate_tracks(T, self.poses().detach(), self.Ks, placed, cfg.track_max_px,
+                                              cfg.track_min_angle_deg)
+                seen = {k: torch.nonzero((T.frame == k) & valid[T.track])[:, 0] for k in todo}
+                k = max(todo, key=lambda j: (len(seen[j]), -j))
+                todo.remove(k)
+                if len(seen[k]) < cfg.reregister_min_inliers:
+                    continue
+                res = pnp_init(X[T.track[seen[k]]].double().numpy(), T.uv[seen[k]].double().numpy(), self.Ks_np[k])
+                if res is None or res[1] < cfg.reregister_min_inliers:
+                    continue
+                self.poses.set(k, torch.tensor(res[0], dtype=torch.float32))
+                self.init_info[k] = f"{self.init_info.get(k, '')}; re-registered at the end by PnP " \
+                                    f"({res[1]}/{len(seen[k])} inliers)"
+                placed.append(k)
+                entry["placed"].append(k)
+                self.lm_ba(sorted(placed), "lm", rounds=1, iters=cfg.reregister_iters)  # the polish converges after
+                todo = sorted(j for j in self.active if j not in placed)  # those PnP missed: again, on more
+            after = [r["frame"] for r in self.quality() if r["registered"]]
+            entry.update(registered=[len(before), len(after)], kept=len(after) > len(before),
+                         seconds=round(time.perf_counter() - t0, 2))
+            if not entry["kept"]:  # the checks say it did not help: back to the poses before
+                for k in self.active:
+                    self.poses.set(k, P0[k])
+                self.init_info = info0
+                self.update_tracks(self.active)
+        self.log.append(entry)
+        if self.callback:
+            self.callback(entry, self)
+        return entry
 
     def polish(self) -> dict:
         """Beyond the paper: a classical sparse bundle adjustment run to convergence (:meth:`lm_ba`) over the frames
@@ -2197,13 +2249,14 @@ class Optimiser:
             self.run_stage(self.refit_stage())
         return entry
 
-    def lm_ba(self, frames: list, name: str) -> dict:
+    def lm_ba(self, frames: list, name: str, rounds: int | None = None, iters: int | None = None) -> dict:
         """The tracks re-triangulated from ``frames`` and their poses and points solved by :func:`bundle_adjust`
-        (Levenberg-Marquardt, cfg.polish_iters), with the inlier and Huber thresholds in units of the tracks' noise
-        (:func:`track_noise_px`); the gauge frame stays.  The points restart from the new poses.  Repeated, each
-        round from the last one's poses (new noise, points and inliers), up to cfg.polish_rounds times or until no
-        pose turns by more than cfg.polish_tol_deg.  -> the log entry (stage ``name``): the first round's cost and
-        median residual before, the last round's after, and how far each round turned the poses."""
+        (Levenberg-Marquardt, cfg.polish_iters or ``iters``), with the inlier and Huber thresholds in units of the
+        tracks' noise (:func:`track_noise_px`); the gauge frame stays.  The points restart from the new poses.
+        Repeated, each round from the last one's poses (new noise, points and inliers), up to cfg.polish_rounds (or
+        ``rounds``) times or until no pose turns by more than cfg.polish_tol_deg.  -> the log entry (stage
+        ``name``): the first round's cost and median residual before, the last round's after, and how far each
+        round turned the poses."""
         cfg, P0 = self.cfg, self.poses().detach()
         T = build_tracks(self.pairs, self.edges)
         entry = {"frame": self.N - 1 if name == "polish" else max(frames), "stage": name, "iterations": 0,
@@ -2211,12 +2264,12 @@ class Optimiser:
         if len(frames) >= 2 and T.n:
             fixed = self.gauge_frame if self.gauge_frame in frames else frames[0]
             P, rounds = P0, []
-            for _ in range(cfg.polish_rounds):
+            for _ in range(rounds or cfg.polish_rounds):
                 sigma = track_noise_px(T, P, self.Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
                 max_px = min(max(cfg.polish_inlier_sigma * sigma, 0.5), cfg.track_max_px)
                 X, valid, inl = triangulate_tracks(T, P, self.Ks, frames, max_px, cfg.track_min_angle_deg,
                                                    return_inliers=True)
-                c2w, _, info = bundle_adjust(T, valid[T.track] & inl, X, P, self.Ks, fixed, cfg.polish_iters,
+                c2w, _, info = bundle_adjust(T, valid[T.track] & inl, X, P, self.Ks, fixed, iters or cfg.polish_iters,
                                              max(cfg.polish_huber_sigma * sigma, 0.1))
                 turn = rotation_error_deg(c2w[frames, :3, :3].numpy(), P[frames, :3, :3].double().numpy())
                 rounds.append({**info, "sigma_px": round(sigma, 4), "turn": float(turn.max())})

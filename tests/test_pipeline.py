@@ -64,16 +64,25 @@ def test_smoke_recovers_12_frames(orbit96):
     assert turns[-1] <= cfg.polish_tol_deg < min(turns[:-1], default=1.0) or polish["rounds"] == cfg.polish_rounds
 
 
-def test_polish_rounds_reach_a_fixed_point(orbit96):
-    """The final BA's rounds (noise, points and inliers re-estimated from the last round's poses) stop where one
-    more round turns no pose by more than polish_tol_deg; a single round (polish_rounds=1) stops short of it."""
-    from ctnerf_lite.ctnerf import rotation_error_deg
-
-    imgs, _, K, c2w = orbit96
+@pytest.fixture(scope="module")
+def fitted10(orbit96):
+    """The first 10 frames of the orbit fitted in smoke mode without the final BA (and so without re-registration):
+    an optimiser to fork for experiments on the end of the schedule."""
+    imgs, _, K, _ = orbit96
     cfg = get_config("smoke", test_every=0, polish_iters=0)
     images = imgs[:10]
     base = make_optimiser(images, K, cfg, _matcher(images, cfg))
     base.fit()
+    return base
+
+
+def test_polish_rounds_reach_a_fixed_point(orbit96, fitted10):
+    """The final BA's rounds (noise, points and inliers re-estimated from the last round's poses) stop where one
+    more round turns no pose by more than polish_tol_deg; a single round (polish_rounds=1) stops short of it."""
+    from ctnerf_lite.ctnerf import rotation_error_deg
+
+    _, _, _, c2w = orbit96
+    base, cfg = fitted10, fitted10.cfg
     frames = list(base.active)
     for rounds in (1, cfg.polish_rounds):
         o = base.fork(polish_iters=100, polish_rounds=rounds)
@@ -99,6 +108,40 @@ def test_polish_rounds_reach_a_fixed_point(orbit96):
         assert o.polish()["frames"] == n_in
         err = pose_errors(o.poses().detach().double().numpy()[frames], c2w[frames])["rot_deg"][5]
         assert (err < 0.3) if tol else (err > 0.8), (tol, err)
+
+
+def test_reregistration_places_a_part_joined_only_through_a_failed_frame_again(orbit96, fitted10):
+    """lego's failure, made on purpose: frames 5-9 turned by 2 deg as one rigid part about frame 5's centre (their
+    matches among themselves still agree), frame 5 tilted 3 deg more, and no edge left between 0-4 and 6-9.  Frame
+    5 fails its check and 6-9 are not connected to the main part 0-4.  Re-registration places 5, then 6-9, by
+    PnP on the points of the frames already placed, each followed by a short sparse BA: every frame registered,
+    each within 0.3 deg.  When PnP may place none (min inliers out of reach) every pose stays as it was."""
+    _, _, _, c2w = orbit96
+    o = fitted10.fork(polish_iters=100)
+    o.edges = [e for e in o.edges if not (min(e) <= 4 and max(e) >= 6)]
+    P = o.poses().detach().double()
+    turn = torch.as_tensor(cv2_rodrigues([0, np.radians(2.0), 0]), dtype=torch.float64)
+    for k in range(5, 10):
+        Pk = P[k].clone()
+        Pk[:3, :3] = turn @ P[k, :3, :3]
+        Pk[:3, 3] = P[5, :3, 3] + turn @ (P[k, :3, 3] - P[5, :3, 3])
+        if k == 5:
+            Pk[:3, :3] = Pk[:3, :3] @ torch.as_tensor(cv2_rodrigues([np.radians(3.0), 0, 0]), dtype=torch.float64)
+        o.poses.set(k, Pk.float())
+    q = {r["frame"]: r for r in o.quality()}
+    assert [k for k in q if q[k]["registered"]] == [0, 1, 2, 3, 4], {k: q[k]["reason"] for k in q}
+    assert "not connected to the main reconstruction" in q[7]["reason"]
+    stuck = o.fork(reregister_min_inliers=10**6)
+    P0 = stuck.poses().detach().clone()
+    entry = stuck.reregister()
+    assert entry["placed"] == [] and not entry["kept"] and torch.equal(stuck.poses().detach(), P0)
+    entry = o.reregister()
+    assert entry["kept"] and entry["registered"] == [5, 10] and entry["placed"][0] == 5, entry
+    assert sorted(entry["placed"]) == [5, 6, 7, 8, 9] and "re-registered at the end by PnP" in o.init_info[7]
+    assert all(r["registered"] for r in o.quality())
+    err = pose_errors(o.poses().detach().double().numpy(), c2w[:10])["rot_deg"]
+    undamaged = pose_errors(P.numpy(), c2w[:10])["rot_deg"]  # the fit before the damage: worst 0.38 deg, measured
+    assert err.max() < 0.3 and err.max() <= undamaged.max(), (err, undamaged)  # damaged: 2 deg and more
 
 
 def test_resume_is_exact_and_finished_runs_are_not_redone(orbit96):

@@ -117,9 +117,10 @@ class Config:
     many (1 = a single solve)."""
     polish_tol_deg: float = 0.01
     """... stopping after the first round in which no pose turned by more than this (deg)."""
-    polish_max_sampson_px: float = 0.0
+    polish_max_sampson_px: float = 2.0
     """Frames that enter that final BA: 0 = those that pass the registration checks before it; above 0, every
-    posed frame whose matches' median epipolar error is below this (px) and that is connected to the main part."""
+    posed frame whose matches' median epipolar error is below this (px) and that is connected to the main part
+    (the strict checks judge after it)."""
     reregister: bool = True
     """Before that final BA: active frames that fail the registration checks (a pose gone wrong after it was
     registered, a part joined only through such a frame) are placed again, one at a time, by PnP-RANSAC on the

@@ -96,9 +96,9 @@ def test_polish_rounds_reach_a_fixed_point(orbit96, fitted10):
             assert entry["rounds"] < rounds and turn <= cfg.polish_tol_deg, (entry["round_turn_deg"], turn)
         else:
             assert turn > cfg.polish_tol_deg, turn  # measured: one round leaves the next one work to do
-    # which frames enter it: by default those that pass the registration checks (a frame tilted by 1 deg, about
-    # 1.4 px across its epipolar lines, stays out and keeps its tilt); polish_max_sampson_px=2 lets it in and
-    # the BA brings it back
+    # which frames enter it: with polish_max_sampson_px=0 those that pass the registration checks (a frame tilted
+    # by 1 deg, about 1.4 px across its epipolar lines, stays out and keeps its tilt); the default 2 px lets it in
+    # and the BA brings it back
     tilted = base.fork(polish_iters=100, polish_field_iters=0)
     P5 = tilted.poses([5])[0].detach().clone()
     P5[:3, :3] = P5[:3, :3] @ torch.as_tensor(cv2_rodrigues([np.radians(1.0), 0, 0]), dtype=P5.dtype)

@@ -124,12 +124,13 @@ class Config:
     reregister: bool = True
     """Before that final BA: active frames that fail the registration checks (a pose gone wrong after it was
     registered, a part joined only through such a frame) are placed again, one at a time, by PnP-RANSAC on the
-    tracks' points triangulated from the frames that pass, each followed by one round of that BA (incremental
+    tracks' points triangulated from the frames that pass, each followed by a short run of that BA (incremental
     SfM's registration, run once more at the end); kept only when the checks then register more frames."""
     reregister_min_inliers: int = 12
     """PnP inliers (2 px) a frame needs to be placed again by that re-registration."""
     reregister_iters: int = 20
-    """Levenberg-Marquardt iterations of the sparse BA after each frame it places (the final BA converges after)."""
+    """Levenberg-Marquardt iterations per round of the sparse BA after each frame it places (rounds as the final
+    BA's, polish_rounds; the final BA converges after)."""
     polish_huber_sigma: float = 3.0
     """Huber threshold of that final BA in units of the tracks' noise (their median reprojection error, px; at
     least 0.1 px)."""

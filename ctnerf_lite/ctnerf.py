@@ -2187,7 +2187,7 @@ class Optimiser:
         6.3 px at the end, and the 11 frames placed after it only through it).  Every active frame that fails the
         checks is placed again, from scratch, on the frames that pass: the next best one (most observations of
         tracks triangulated from the placed frames) by PnP-RANSAC (:func:`pnp_init`, >= cfg.reregister_min_inliers
-        inliers), then one short round of sparse BA over the placed frames (:meth:`lm_ba`, cfg.reregister_iters),
+        inliers), then a short sparse BA over the placed frames (:meth:`lm_ba`, cfg.reregister_iters per round),
         until none is left that PnP can place.  The checks then judge again; when they register fewer frames than
         before, every pose goes back to where it was.  -> the log entry (stage ``reregister``: the frames placed,
         registered before / after, kept)."""
@@ -2216,7 +2216,7 @@ class Optimiser:
                                     f"({res[1]}/{len(seen[k])} inliers)"
                 placed.append(k)
                 entry["placed"].append(k)
-                self.lm_ba(sorted(placed), "lm", rounds=1, iters=cfg.reregister_iters)  # the polish converges after
+                self.lm_ba(sorted(placed), "lm", iters=cfg.reregister_iters)  # the polish converges after
                 todo = sorted(j for j in self.active if j not in placed)  # those PnP missed: again, on more
             after = [r["frame"] for r in self.quality() if r["registered"]]
             entry.update(registered=[len(before), len(after)], kept=len(after) > len(before),
@@ -2249,12 +2249,12 @@ class Optimiser:
             self.run_stage(self.refit_stage())
         return entry
 
-    def lm_ba(self, frames: list, name: str, rounds: int | None = None, iters: int | None = None) -> dict:
+    def lm_ba(self, frames: list, name: str, iters: int | None = None) -> dict:
         """The tracks re-triangulated from ``frames`` and their poses and points solved by :func:`bundle_adjust`
         (Levenberg-Marquardt, cfg.polish_iters or ``iters``), with the inlier and Huber thresholds in units of the
         tracks' noise (:func:`track_noise_px`); the gauge frame stays.  The points restart from the new poses.
-        Repeated, each round from the last one's poses (new noise, points and inliers), up to cfg.polish_rounds (or
-        ``rounds``) times or until no pose turns by more than cfg.polish_tol_deg.  -> the log entry (stage
+        Repeated, each round from the last one's poses (new noise, points and inliers), up to cfg.polish_rounds
+        times or until no pose turns by more than cfg.polish_tol_deg.  -> the log entry (stage
         ``name``): the first round's cost and median residual before, the last round's after, and how far each
         round turned the poses."""
         cfg, P0 = self.cfg, self.poses().detach()
@@ -2264,7 +2264,7 @@ class Optimiser:
         if len(frames) >= 2 and T.n:
             fixed = self.gauge_frame if self.gauge_frame in frames else frames[0]
             P, rounds = P0, []
-            for _ in range(rounds or cfg.polish_rounds):
+            for _ in range(cfg.polish_rounds):
                 sigma = track_noise_px(T, P, self.Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
                 max_px = min(max(cfg.polish_inlier_sigma * sigma, 0.5), cfg.track_max_px)
                 X, valid, inl = triangulate_tracks(T, P, self.Ks, frames, max_px, cfg.track_min_angle_deg,

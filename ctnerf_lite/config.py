@@ -126,6 +126,9 @@ class Config:
     registered, a part joined only through such a frame) are placed again, one at a time, by PnP-RANSAC on the
     tracks' points triangulated from the frames that pass, each followed by a short run of that BA (incremental
     SfM's registration, run once more at the end); kept only when the checks then register more frames."""
+    reregister_passes: int = 2
+    """Passes of re-registration and the final BA: after the first, another runs while active frames still fail
+    the checks (the BA can bring one within reach), until a re-registration keeps nothing (1 = once)."""
     reregister_min_inliers: int = 12
     """PnP inliers (2 px) a frame needs to be placed again by that re-registration."""
     reregister_iters: int = 20
@@ -299,7 +302,7 @@ RANGES = {
     "track_max_px": (1e-3, INF), "polish_iters": (0, 1 << 20), "polish_field_iters": (0, 1 << 30),
     "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_max_sampson_px": (0, INF),
     "polish_huber_sigma": (1e-3, INF), "polish_inlier_sigma": (1e-3, INF),
-    "reregister_min_inliers": (4, 1 << 30), "reregister_iters": (1, 1 << 20),
+    "reregister_min_inliers": (4, 1 << 30), "reregister_passes": (1, 1 << 10), "reregister_iters": (1, 1 << 20),
     "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "match_max_width": (0, 1 << 16),
     "n_init": (2, 1 << 16),
     "n_window": (1, 1 << 16), "beta_init": (0, 1 << 30), "beta_track": (0, 1 << 30), "beta_window": (0, 1 << 30),

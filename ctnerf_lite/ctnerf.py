@@ -2174,12 +2174,27 @@ class Optimiser:
         self.update_tracks(self.active)
         self.run_stage(self.post_stage())
         if self.uses_correspondences and self.cfg.tracks and self.cfg.polish_iters > 0:
-            if self.cfg.reregister:
-                self.reregister()
-            self.polish()
+            self.register_and_polish()
         for i in self.test:  # test-time pose optimisation against the final field
             self.pose_test_frame(i, alpha=None)
         self.finished = True
+
+    def register_and_polish(self) -> list:
+        """The end of the schedule beyond the paper: :meth:`reregister` (with cfg.reregister), then the final BA
+        (:meth:`polish`, with its field refit).  That BA can bring a frame that failed within reach of the
+        registered ones (synth_repetitive's first three frames), so the pair runs again, up to
+        cfg.reregister_passes times, while active frames fail the checks and until a re-registration keeps
+        nothing.  -> the log entries of the re-registrations."""
+        entries = []
+        for p in range(self.cfg.reregister_passes if self.cfg.reregister else 1):
+            if p and all(r["registered"] for r in self.quality() if r["frame"] in self.active):
+                break
+            if self.cfg.reregister:
+                entries.append(self.reregister())
+                if p and not entries[-1]["kept"]:
+                    break
+            self.polish()
+        return entries
 
     def reregister(self) -> dict:
         """Beyond the paper: incremental SfM's registration run once more, at the end.  A frame can pass its check

@@ -144,6 +144,34 @@ def test_reregistration_places_a_part_joined_only_through_a_failed_frame_again(o
     assert err.max() < 0.3 and err.max() <= undamaged.max(), (err, undamaged)  # damaged: 2 deg and more
 
 
+def test_register_and_polish_runs_again_only_while_frames_fail(fitted10):
+    """The end of the schedule: re-registration, then the final BA, again while frames fail the checks and until a
+    re-registration keeps nothing.  Frame 9 turned by 20 deg fails; the first pass places it again, every frame
+    passes, no second pass.  A frame PnP cannot place (min inliers out of reach) gets a second re-registration,
+    which keeps nothing, and no second BA; with reregister_passes=1 none."""
+    def damaged(**kw):
+        o = fitted10.fork(polish_iters=100, polish_field_iters=0, **kw)
+        P9 = o.poses([9])[0].detach().clone()
+        P9[:3, :3] = P9[:3, :3] @ torch.as_tensor(cv2_rodrigues([0, np.radians(20.0), 0]), dtype=P9.dtype)
+        o.poses.set(9, P9)
+        assert not {r["frame"]: r for r in o.quality()}[9]["registered"]
+        return o
+
+    def stages(o, n0):
+        return [e["stage"] for e in o.log[n0:]]
+
+    o = damaged()
+    n0 = len(o.log)
+    entries = o.register_and_polish()
+    assert [e["placed"] for e in entries] == [[9]] and entries[0]["kept"], entries
+    assert stages(o, n0) == ["lm", "reregister", "polish"] and all(r["registered"] for r in o.quality())
+    for passes, expected in ((2, ["reregister", "polish", "reregister"]), (1, ["reregister", "polish"])):
+        o = damaged(reregister_min_inliers=10**6, reregister_passes=passes)
+        n0 = len(o.log)
+        entries = o.register_and_polish()
+        assert stages(o, n0) == expected and not any(e["kept"] for e in entries), stages(o, n0)
+
+
 def test_resume_is_exact_and_finished_runs_are_not_redone(orbit96):
     imgs, _, K, _ = orbit96
     cfg = get_config("smoke", **TINY, test_every=0)

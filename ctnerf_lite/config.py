@@ -131,9 +131,11 @@ class Config:
     the checks (the BA can bring one within reach), until a re-registration keeps nothing (1 = once)."""
     reregister_min_inliers: int = 12
     """PnP inliers (2 px) a frame needs to be placed again by that re-registration."""
-    reregister_iters: int = 20
-    """Levenberg-Marquardt iterations per round of the sparse BA after each frame it places (rounds as the final
-    BA's, polish_rounds; the final BA converges after)."""
+    reregister_iters: int = 100
+    """Levenberg-Marquardt iterations of the sparse BA after each frame it places (the final BA converges after)."""
+    reregister_rounds: int = 1
+    """Rounds of that BA (as polish_rounds; 1 = a single solve from the new poses: lego 0.59 deg, against 0.70 with
+    rounds as the final BA's of 20 iterations each)."""
     polish_huber_sigma: float = 3.0
     """Huber threshold of that final BA in units of the tracks' noise (their median reprojection error, px; at
     least 0.1 px)."""
@@ -302,7 +304,8 @@ RANGES = {
     "track_max_px": (1e-3, INF), "polish_iters": (0, 1 << 20), "polish_field_iters": (0, 1 << 30),
     "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_max_sampson_px": (0, INF),
     "polish_huber_sigma": (1e-3, INF), "polish_inlier_sigma": (1e-3, INF),
-    "reregister_min_inliers": (4, 1 << 30), "reregister_passes": (1, 1 << 10), "reregister_iters": (1, 1 << 20),
+    "reregister_min_inliers": (4, 1 << 30), "reregister_passes": (1, 1 << 10),
+    "reregister_iters": (1, 1 << 20), "reregister_rounds": (1, 1 << 10),
     "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "match_max_width": (0, 1 << 16),
     "n_init": (2, 1 << 16),
     "n_window": (1, 1 << 16), "beta_init": (0, 1 << 30), "beta_track": (0, 1 << 30), "beta_window": (0, 1 << 30),

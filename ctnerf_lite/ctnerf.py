@@ -2202,7 +2202,7 @@ class Optimiser:
         6.3 px at the end, and the 11 frames placed after it only through it).  Every active frame that fails the
         checks is placed again, from scratch, on the frames that pass: the next best one (most observations of
         tracks triangulated from the placed frames) by PnP-RANSAC (:func:`pnp_init`, >= cfg.reregister_min_inliers
-        inliers), then a short sparse BA over the placed frames (:meth:`lm_ba`, cfg.reregister_iters per round),
+        inliers), then a sparse BA over the placed frames (:meth:`lm_ba`, cfg.reregister_iters, cfg.reregister_rounds),
         until none is left that PnP can place.  The checks then judge again; when they register fewer frames than
         before, every pose goes back to where it was.  -> the log entry (stage ``reregister``: the frames placed,
         registered before / after, kept)."""
@@ -2231,7 +2231,7 @@ class Optimiser:
                                     f"({res[1]}/{len(seen[k])} inliers)"
                 placed.append(k)
                 entry["placed"].append(k)
-                self.lm_ba(sorted(placed), "lm", iters=cfg.reregister_iters)  # the polish converges after
+                self.lm_ba(sorted(placed), "lm", cfg.reregister_iters, cfg.reregister_rounds)  # polish converges after
                 todo = sorted(j for j in self.active if j not in placed)  # those PnP missed: again, on more
             after = [r["frame"] for r in self.quality() if r["registered"]]
             entry.update(registered=[len(before), len(after)], kept=len(after) > len(before),
@@ -2264,22 +2264,22 @@ class Optimiser:
             self.run_stage(self.refit_stage())
         return entry
 
-    def lm_ba(self, frames: list, name: str, iters: int | None = None) -> dict:
+    def lm_ba(self, frames: list, name: str, iters: int | None = None, rounds: int | None = None) -> dict:
         """The tracks re-triangulated from ``frames`` and their poses and points solved by :func:`bundle_adjust`
-        (Levenberg-Marquardt, cfg.polish_iters or ``iters``), with the inlier and Huber thresholds in units of the
+        (Levenberg-Marquardt, ``iters`` or cfg.polish_iters), with the inlier and Huber thresholds in units of the
         tracks' noise (:func:`track_noise_px`); the gauge frame stays.  The points restart from the new poses.
-        Repeated, each round from the last one's poses (new noise, points and inliers), up to cfg.polish_rounds
-        times or until no pose turns by more than cfg.polish_tol_deg.  -> the log entry (stage
+        Repeated, each round from the last one's poses (new noise, points and inliers), up to ``rounds`` or
+        cfg.polish_rounds times or until no pose turns by more than cfg.polish_tol_deg.  -> the log entry (stage
         ``name``): the first round's cost and median residual before, the last round's after, and how far each
         round turned the poses."""
-        cfg, P0 = self.cfg, self.poses().detach()
+        cfg, P0, n_rounds = self.cfg, self.poses().detach(), rounds or self.cfg.polish_rounds
         T = build_tracks(self.pairs, self.edges)
         entry = {"frame": self.N - 1 if name == "polish" else max(frames), "stage": name, "iterations": 0,
                  "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}
         if len(frames) >= 2 and T.n:
             fixed = self.gauge_frame if self.gauge_frame in frames else frames[0]
-            P, rounds = P0, []
-            for _ in range(cfg.polish_rounds):
+            P, done = P0, []
+            for _ in range(n_rounds):
                 sigma = track_noise_px(T, P, self.Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
                 max_px = min(max(cfg.polish_inlier_sigma * sigma, 0.5), cfg.track_max_px)
                 X, valid, inl = triangulate_tracks(T, P, self.Ks, frames, max_px, cfg.track_min_angle_deg,
@@ -2287,19 +2287,19 @@ class Optimiser:
                 c2w, _, info = bundle_adjust(T, valid[T.track] & inl, X, P, self.Ks, fixed, iters or cfg.polish_iters,
                                              max(cfg.polish_huber_sigma * sigma, 0.1))
                 turn = rotation_error_deg(c2w[frames, :3, :3].numpy(), P[frames, :3, :3].double().numpy())
-                rounds.append({**info, "sigma_px": round(sigma, 4), "turn": float(turn.max())})
+                done.append({**info, "sigma_px": round(sigma, 4), "turn": float(turn.max())})
                 P = c2w.float()
                 if turn.max() <= cfg.polish_tol_deg:
                     break
             moved = rotation_error_deg(P[frames, :3, :3].double().numpy(), P0[frames, :3, :3].double().numpy())
             for k in frames:
                 self.poses.set(k, P[k])
-            last = rounds[-1]
-            entry.update(last, iterations=sum(r["steps"] for r in rounds), steps=sum(r["steps"] for r in rounds),
-                         cost=[rounds[0]["cost"][0], last["cost"][1]],
-                         median_px=[rounds[0]["median_px"][0], last["median_px"][1]],
-                         seconds=round(sum(r["seconds"] for r in rounds), 2), rounds=len(rounds),
-                         round_turn_deg=[round(r["turn"], 4) for r in rounds],
+            last = done[-1]
+            entry.update(last, iterations=sum(r["steps"] for r in done), steps=sum(r["steps"] for r in done),
+                         cost=[done[0]["cost"][0], last["cost"][1]],
+                         median_px=[done[0]["median_px"][0], last["median_px"][1]],
+                         seconds=round(sum(r["seconds"] for r in done), 2), rounds=len(done),
+                         round_turn_deg=[round(r["turn"], 4) for r in done],
                          moved_deg_max=round(float(moved.max()), 4), moved_deg_mean=round(float(moved.mean()), 4))
             entry.pop("turn")
         self.log.append(entry)

@@ -96,6 +96,9 @@ def test_polish_rounds_reach_a_fixed_point(orbit96, fitted10):
             assert entry["rounds"] < rounds and turn <= cfg.polish_tol_deg, (entry["round_turn_deg"], turn)
         else:
             assert turn > cfg.polish_tol_deg, turn  # measured: one round leaves the next one work to do
+    # the rounds and iterations of one call (re-registration's BA after each frame it places) override the config's
+    one = base.fork(polish_iters=100).lm_ba(frames, "lm", iters=7, rounds=1)
+    assert one["rounds"] == 1 and one["steps"] <= 7, (one["rounds"], one["steps"])
     # which frames enter it: with polish_max_sampson_px=0 those that pass the registration checks (a frame tilted
     # by 1 deg, about 1.4 px across its epipolar lines, stays out and keeps its tilt); the default 2 px lets it in
     # and the BA brings it back

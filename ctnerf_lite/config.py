@@ -134,8 +134,8 @@ class Config:
     reregister_iters: int = 100
     """Levenberg-Marquardt iterations of the sparse BA after each frame it places (the final BA converges after)."""
     reregister_rounds: int = 1
-    """Rounds of that BA (as polish_rounds; 1 = a single solve from the new poses: lego 0.59 deg, against 0.70 with
-    rounds as the final BA's of 20 iterations each)."""
+    """Rounds of that BA (as polish_rounds; 1 = a single solve from the new poses: lego 0.61 deg on the suite,
+    against 0.70 with rounds as the final BA's of 20 iterations each)."""
     polish_huber_sigma: float = 3.0
     """Huber threshold of that final BA in units of the tracks' noise (their median reprojection error, px; at
     least 0.1 px)."""

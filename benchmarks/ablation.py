@@ -26,6 +26,7 @@ ROWS = [  # (folder name, extra run arguments): the default, one lever off at a 
     ("no-global", ["--no-global"]),
     ("no-final-ba", ["--set=polish_iters=0"]),  # no Levenberg-Marquardt bundle adjustment after post optimisation
     ("one-round-ba", ["--set=polish_rounds=1"]),  # that bundle adjustment solved once, not re-triangulated in rounds
+    ("no-reregister", ["--set=reregister=false"]),  # frames failing the checks are not placed again before it
     ("paper-schedule", ["--paper-schedule"]),
     # the default before the tracks' sparse BA: the paper's rendered-depth L_rp (weight 0.3) beside the epipolar term
     ("rendered-depth", ["--set=tracks=false", "--set=ba_weight=0", "--set=ds_weight=0", "--set=reproj_weight=0.3"]),

@@ -276,6 +276,11 @@ def cmd_run(a) -> int:
                                upsample_below=cfg.match_upsample_below, min_eig=DENSE_MIN_EIG)
         return q * sx, p * sx, c
 
+    def judge_matcher(i, j):  # with --matcher dense the checks judge by SIFT matches (JUDGED_BY_SIFT)
+        q, p, c = cached_match(full.images[i], full.images[j], "sift", cache_dir=cache,
+                               upsample_below=cfg.match_upsample_below)
+        return q * sx, p * sx, c
+
     def checkpoint(state):
         tmp = ck.with_suffix(".tmp")
         state["fingerprint"] = fingerprint
@@ -294,7 +299,8 @@ def cmd_run(a) -> int:
     np.random.seed(cfg.seed)
     t0 = time.perf_counter()
     try:
-        res = run(scene.images, scene.Ks, cfg, matcher, dense_matcher=dense_matcher, resume_state=resume_state,
+        res = run(scene.images, scene.Ks, cfg, matcher, dense_matcher=dense_matcher, judge_matcher=judge_matcher,
+                  resume_state=resume_state,
                   checkpoint_fn=checkpoint, gt_depth=scene.depth, names=scene.names)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the last checkpoint is {ck}; continue with --resume", file=sys.stderr)

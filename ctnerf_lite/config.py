@@ -61,7 +61,7 @@ class Config:
     """Composite the residual transmittance on white (object-centric data on white)."""
     # --- correspondences ---------------------------------------------------------------------
     matcher: str = "sift"
-    """Correspondence method: 'sift', 'dense' (DIS flow), 'lightglue' or 'roma' (weights needed)."""
+    """Correspondence method: 'sift', 'dense' (DIS flow; the checks judge by SIFT), 'lightglue' or 'roma'."""
     n_m: int = 10000
     """N_m: correspondences kept per pair (those with confidence > t_m)."""
     t_m: float = 0.2

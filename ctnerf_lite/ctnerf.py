@@ -1085,6 +1085,7 @@ def split_frames(n: int, test_every: int):
 
 
 DENSE_MIN_EIG = 1e-3  # the texture check of weak links' dense matches (:func:`ctnerf_lite.matchers.match_dense`)
+JUDGED_BY_SIFT = ("dense",)  # matchers whose matches cannot judge a pose: with them the checks use SIFT matches
 
 
 def _pair_tensors(q, p, c):
@@ -1358,6 +1359,9 @@ def quality_from_state(state: dict, Ks, cfg) -> list:
     frames = sorted(set(state["active"]) | {b for _, b in state.get("test_edges", [])})
     dens = state.get("densified", {})
     sparse = {k: tuple(t[:dens[k]] for t in v) if k in dens else v for k, v in state["pairs"].items()}
+    if state["config"].get("matcher") in JUDGED_BY_SIFT:  # judged by the SIFT matches the run kept for its checks
+        none = (torch.zeros(0, 2), torch.zeros(0, 2), torch.zeros(0))
+        sparse = {k: state.get("judge", {}).get(k, none) for k in state["pairs"]}
     recs = judge_registration(c2w, Ks, sparse, edges, frames, cfg, state.get("rejected", {}))
     recs += [{"frame": int(k), "matches": 0, "edges": [], "registered": False,
               "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
@@ -1410,7 +1414,8 @@ class Optimiser:
     (:class:`CFNeRF`, :class:`BARF`) are subclasses that change only what differs.
     """
 
-    def __init__(self, images, K, cfg, matcher, callback=None, gt_depth=None, names=None, dense_matcher=None):
+    def __init__(self, images, K, cfg, matcher, callback=None, gt_depth=None, names=None, dense_matcher=None,
+                 judge_matcher=None):
         self.cfg = cfg
         self.dev = torch.device(cfg.device)
         self.images = torch.as_tensor(np.asarray(images), dtype=torch.float32, device=self.dev)
@@ -1422,6 +1427,7 @@ class Optimiser:
         self.Ks = torch.as_tensor(self.Ks_np, dtype=torch.float32, device=self.dev)  # [N,3,3]
         self.matcher = matcher
         self.dense_matcher = dense_matcher or self._dense_on_training_images  # (i, j) -> like matcher; weak links
+        self.judge_matcher = judge_matcher or self._sift_on_training_images  # (i, j) -> SIFT matches for the checks
         self.callback = callback
         self.gt_depth = gt_depth  # diagnostics only (never a training signal)
         self.names = names  # frame labels for warnings (default "frame <index>")
@@ -1435,6 +1441,7 @@ class Optimiser:
         self.train, self.test = split_frames(self.N, cfg.test_every)
         self.pairs: dict = {}  # (i, j) -> (q, p, conf) tensors, i < j
         self.densified: dict = {}  # (i, j) -> how many of its matches are sparse (those first, then dense ones)
+        self.judge: dict = {}  # (i, j) -> its SIFT matches, what the checks judge by when cfg.matcher is 'dense'
         self.edges: list = []  # [(i, j)] used in the reprojection loss
         self.rejected: dict = {}  # (i, j) -> median Sampson px: edges dropped as false match sets (prune_edges)
         self.test_edges: list = []  # edges from held-out frames to training frames (test-time posing only)
@@ -1465,6 +1472,12 @@ class Optimiser:
         q, p, c = self.pairs[key]
         return (q, p, c) if (i, j) == key else (p, q, c)
 
+    def _sift_on_training_images(self, i: int, j: int):
+        from ctnerf_lite.matchers import match
+
+        im = lambda k: self.images[k].cpu().numpy()  # noqa: E731
+        return match(im(i), im(j), "sift", upsample_below=self.cfg.match_upsample_below)
+
     def _dense_on_training_images(self, i: int, j: int):
         from ctnerf_lite.matchers import match
 
@@ -1489,14 +1502,29 @@ class Optimiser:
         self._drawn_from = None  # the concatenated draw buffers hold the old matches
         return len(q)
 
+    def judged_pair(self, key: tuple):
+        """Pair ``key``'s SIFT matches (``judge_matcher``, M_sparse selection), once per pair: what the checks
+        judge by when cfg.matcher is 'dense' (:data:`JUDGED_BY_SIFT`), whose flow can agree with a wrong pose
+        (measured on synth_weak with ``--matcher dense``: judged on the flow, 17 of 30 frames were written out at
+        98 deg)."""
+        if key not in self.judge:
+            self.judge[key] = _pair_tensors(*select_sparse(*self.judge_matcher(*key), self.cfg.n_m, self.cfg.t_m,
+                                                           seed=self.cfg.seed))
+        return self.judge[key]
+
     def sparse_pairs(self) -> dict:
-        """The pairs' sparse (keypoint) matches only, without the dense ones of :meth:`densify`: what the
-        registration checks judge a frame by."""
+        """The pairs' sparse (keypoint) matches only, without the dense ones of :meth:`densify` (and, when
+        cfg.matcher is 'dense', their SIFT matches instead, :meth:`judged_pair`): what the registration checks
+        judge a frame by."""
+        if self.cfg.matcher in JUDGED_BY_SIFT:
+            return {k: self.judged_pair(k) for k in self.pairs}
         return {k: tuple(t[:self.densified[k]] for t in v) if k in self.densified else v for k, v in self.pairs.items()}
 
     def n_sparse(self, i: int, j: int) -> int:
-        """How many sparse matches pair (i, j) has."""
+        """How many sparse matches pair (i, j) has (what the checks count)."""
         key = (min(i, j), max(i, j))
+        if self.cfg.matcher in JUDGED_BY_SIFT:
+            return len(self.judged_pair(key)[0])
         return self.densified.get(key, len(self.pair(i, j)[0]))
 
     def add_edges(self, i: int, into: list | None = None, wide: bool = False):
@@ -2334,6 +2362,7 @@ class Optimiser:
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict(), "field_opt": self.field_opt.state_dict(),
                 "poses": self.poses.state_dict(), "pairs": self.pairs, "densified": dict(self.densified),
+                "judge": dict(self.judge),
                 "edges": self.edges, "rejected": dict(self.rejected), "active": self.active,
                 "test_edges": self.test_edges, "deferred": self.deferred, "since_retry": self.since_retry,
                 "done_frames": self.done_frames, "log": self.log, "stage_count": self.stage_count,
@@ -2348,6 +2377,7 @@ class Optimiser:
         self.poses.load_state_dict(s["poses"])
         self.pairs, self.edges, self.active = s["pairs"], [tuple(e) for e in s["edges"]], list(s["active"])
         self.densified = dict(s.get("densified", {}))
+        self.judge = dict(s.get("judge", {}))
         self.rejected = dict(s.get("rejected", {}))
         self._drawn_from = None
         self.test_edges = [tuple(e) for e in s["test_edges"]]
@@ -2435,11 +2465,14 @@ def make_optimiser(images, K, cfg, matcher, **kw) -> Optimiser:
 
 
 def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint_fn=None, callback=None,
-        gt_depth=None, progress: bool = True, names: list | None = None, dense_matcher=None) -> Result:
+        gt_depth=None, progress: bool = True, names: list | None = None, dense_matcher=None,
+        judge_matcher=None) -> Result:
     """The whole method: init -> for each frame: track -> window BA -> global BA -> post.
 
     images [N,H,W,3] in [0,1], K [3,3] or per frame [N,3,3], cfg a Config, matcher(i, j) -> (q [M,2], p [M,2],
-    conf [M]); ``dense_matcher`` the same for the dense matches of weak links (default: DIS flow on ``images``).
+    conf [M]); ``dense_matcher`` the same for the dense matches of weak links (default: DIS flow on ``images``),
+    ``judge_matcher`` for the SIFT matches the checks judge by when cfg.matcher is 'dense' (default: SIFT on
+    ``images``).
     ``checkpoint_fn(state)`` is called after every added frame and at the end; ``resume_state`` continues
     from such a state.  ``callback(entry, optimiser)`` is called after every stage.  ``gt_depth``
     [N,H,W] enables the rendered-depth diagnostic in the log (never used for training).  ``names`` label the
@@ -2453,7 +2486,7 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
         raise ValueError(f"too few frames: {n} given ({len(train)} for training after holding out every "
                          f"{cfg.test_every}th); CT-NeRF needs at least N_init + 1 = {cfg.n_init + 1} training frames")
     opt = make_optimiser(images, K, cfg, matcher, callback=callback, gt_depth=gt_depth, names=names,
-                         dense_matcher=dense_matcher)
+                         dense_matcher=dense_matcher, judge_matcher=judge_matcher)
     if resume_state is not None:
         opt.load_state_dict(resume_state)
     if opt.finished:

@@ -175,6 +175,27 @@ def test_register_and_polish_runs_again_only_while_frames_fail(fitted10):
         assert stages(o, n0) == expected and not any(e["kept"] for e in entries), stages(o, n0)
 
 
+def test_dense_matcher_is_judged_by_sift_matches(fitted10):
+    """With cfg.matcher 'dense' the checks count and judge the judge matcher's SIFT matches, never the flow that
+    feeds the losses (flow on weak texture agrees with a wrong pose).  The same fit judged on the same SIFT matches
+    passes as before; judged on 5 per pair it fails, every frame; a checkpoint is judged the same way."""
+    from ctnerf_lite.ctnerf import quality_from_state
+
+    before = [r["registered"] for r in fitted10.quality()]
+    assert all(before)
+    o = fitted10.fork(matcher="dense")
+    o.judge_matcher = fitted10.matcher
+    o.pairs = {k: tuple(t[:0] for t in v) for k, v in o.pairs.items()}  # the loss side holds nothing to judge by
+    assert [r["registered"] for r in o.quality()] == before
+    assert all(torch.equal(a, b) for k, v in o.sparse_pairs().items() for a, b in zip(v, fitted10.pairs[k]))
+    o.judge, o.judge_matcher = {}, lambda i, j: tuple(a[:5] for a in fitted10.matcher(i, j))
+    recs = o.quality()
+    assert not any(r["registered"] for r in recs) and "verified matches" in recs[5]["reason"], recs[5]
+    assert o.n_sparse(4, 5) == 5
+    again = quality_from_state(o.state_dict(), o.Ks, o.cfg)
+    assert [(r["frame"], r["registered"]) for r in again] == [(r["frame"], r["registered"]) for r in recs]
+
+
 def test_resume_is_exact_and_finished_runs_are_not_redone(orbit96):
     imgs, _, K, _ = orbit96
     cfg = get_config("smoke", **TINY, test_every=0)

@@ -149,7 +149,7 @@ def test_epipolar_error_without_baseline_is_zero_and_finite():
     M = len(q)
     loss = epipolar_error(q, p, conf, c2w1.expand(M, 4, 4), compose_update(c2w1, xi).expand(M, 4, 4), K)
     loss.backward()
-    assert float(loss) == 0.0 and torch.isfinite(xi.grad).all()
+    assert float(loss.detach()) == 0.0 and torch.isfinite(xi.grad).all()
 
 
 @pytest.mark.parametrize("batch", [1, 4])

@@ -131,6 +131,10 @@ class Config:
     the checks (the BA can bring one within reach), until a re-registration keeps nothing (1 = once)."""
     reregister_min_inliers: int = 12
     """PnP inliers (2 px) a frame needs to be placed again by that re-registration."""
+    reregister_verify: bool = True
+    """Each frame re-registration places must then be within reach of the final BA on its matches to the frames
+    placed (median epipolar error <= polish_max_sampson_px), or its placement and that BA are undone (PnP on
+    repetitive texture can place a frame on false tracks)."""
     reregister_iters: int = 100
     """Levenberg-Marquardt iterations of the sparse BA after each frame it places (the final BA converges after)."""
     reregister_rounds: int = 1

@@ -2230,15 +2230,17 @@ class Optimiser:
         6.3 px at the end, and the 11 frames placed after it only through it).  Every active frame that fails the
         checks is placed again, from scratch, on the frames that pass: the next best one (most observations of
         tracks triangulated from the placed frames) by PnP-RANSAC (:func:`pnp_init`, >= cfg.reregister_min_inliers
-        inliers), then a sparse BA over the placed frames (:meth:`lm_ba`, cfg.reregister_iters, cfg.reregister_rounds),
-        until none is left that PnP can place.  The checks then judge again; when they register fewer frames than
+        inliers), then a sparse BA over the placed frames (:meth:`lm_ba`, cfg.reregister_iters, cfg.reregister_rounds);
+        with cfg.reregister_verify the frame must then pass :meth:`placed_check`, or both are undone (``refused``;
+        it is tried again once more frames are placed), until none is left that PnP can place.  The checks then
+        judge again; when they register fewer frames than
         before, every pose goes back to where it was.  -> the log entry (stage ``reregister``: the frames placed,
-        registered before / after, kept)."""
+        those refused, registered before / after, kept)."""
         cfg = self.cfg
         before = [r["frame"] for r in self.quality() if r["registered"]]
         todo = sorted(k for k in self.active if k not in before)
         entry = {"frame": self.N - 1, "stage": "reregister", "iterations": 0, "photo": float("nan"),
-                 "reproj": float("nan"), "seconds": 0.0, "candidates": list(todo), "placed": [],
+                 "reproj": float("nan"), "seconds": 0.0, "candidates": list(todo), "placed": [], "refused": [],
                  "registered": [len(before), len(before)], "kept": False}
         if len(before) >= 2 and todo:
             t0, P0, info0 = time.perf_counter(), self.poses().detach().clone(), dict(self.init_info)
@@ -2254,12 +2256,18 @@ class Optimiser:
                 res = pnp_init(X[T.track[seen[k]]].double().numpy(), T.uv[seen[k]].double().numpy(), self.Ks_np[k])
                 if res is None or res[1] < cfg.reregister_min_inliers:
                     continue
+                P1 = self.poses().detach().clone()
                 self.poses.set(k, torch.tensor(res[0], dtype=torch.float32))
+                self.lm_ba(sorted(placed + [k]), "lm", cfg.reregister_iters, cfg.reregister_rounds)  # polish after
+                if cfg.reregister_verify and not self.placed_check(k, placed):
+                    for j in self.active:  # placed on false tracks: undone, tried again once more frames are placed
+                        self.poses.set(j, P1[j])
+                    entry["refused"].append(k)
+                    continue
                 self.init_info[k] = f"{self.init_info.get(k, '')}; re-registered at the end by PnP " \
                                     f"({res[1]}/{len(seen[k])} inliers)"
                 placed.append(k)
                 entry["placed"].append(k)
-                self.lm_ba(sorted(placed), "lm", cfg.reregister_iters, cfg.reregister_rounds)  # polish converges after
                 todo = sorted(j for j in self.active if j not in placed)  # those PnP missed: again, on more
             after = [r["frame"] for r in self.quality() if r["registered"]]
             entry.update(registered=[len(before), len(after)], kept=len(after) > len(before),
@@ -2273,6 +2281,15 @@ class Optimiser:
         if self.callback:
             self.callback(entry, self)
         return entry
+
+    def placed_check(self, k: int, placed: list) -> bool:
+        """Is frame k, just placed by re-registration, within reach of the final BA on its matches to the
+        ``placed`` frames (median epipolar error <= cfg.polish_max_sampson_px, or the strict check's
+        cfg.quality_max_sampson_px when that is 0; any number of matches)?"""
+        edges = [e for e in self.edges if k in e and (e[0] if e[1] == k else e[1]) in placed]
+        px = self.cfg.polish_max_sampson_px or self.cfg.quality_max_sampson_px
+        rec = frame_quality(self.poses().detach(), self.Ks, self.sparse_pairs(), edges, [k], px, 1)[0]
+        return rec["registered"]
 
     def polish(self) -> dict:
         """Beyond the paper: a classical sparse bundle adjustment run to convergence (:meth:`lm_ba`) over the frames

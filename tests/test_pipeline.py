@@ -175,6 +175,40 @@ def test_register_and_polish_runs_again_only_while_frames_fail(fitted10):
         assert stages(o, n0) == expected and not any(e["kept"] for e in entries), stages(o, n0)
 
 
+def test_reregistration_refuses_a_placement_its_matches_contradict(fitted10, monkeypatch):
+    """A frame PnP places where its own matches to the placed frames say it is not (false tracks on repetitive
+    texture) is refused: its placement and the BA after it are undone, exactly, and the log lists it; with
+    reregister_verify off it is placed (and the final checks then undo the whole re-registration)."""
+    import ctnerf_lite.ctnerf as C
+
+    real = C.pnp_init
+    turn = cv2_rodrigues([0, np.radians(30.0), 0])
+
+    def wrong_pnp(X, p, K, **kw):  # the pose PnP finds, turned 30 deg
+        res = real(X, p, K, **kw)
+        if res is None:
+            return None
+        c2w = res[0].copy()
+        c2w[:3, :3] = c2w[:3, :3] @ turn
+        return c2w, res[1]
+
+    o = fitted10.fork(reregister_iters=1, polish_iters=100, polish_field_iters=0)
+    P9 = o.poses([9])[0].detach().clone()
+    P9[:3, :3] = P9[:3, :3] @ torch.as_tensor(cv2_rodrigues([0, np.radians(20.0), 0]), dtype=P9.dtype)
+    o.poses.set(9, P9)
+    before = o.poses().detach().clone()
+    monkeypatch.setattr(C, "pnp_init", wrong_pnp)
+    e = o.fork().reregister()
+    assert e["candidates"] == [9] and e["refused"] == [9] and e["placed"] == [] and not e["kept"], e
+    f = o.fork()
+    n0 = len(f.log)
+    f.lm_ba = lambda *a, **k: None  # so that the poses after an undone placement can be compared exactly
+    e = f.reregister()
+    assert e["refused"] == [9] and torch.equal(f.poses().detach(), before) and len(f.log) == n0 + 1
+    e = o.fork(reregister_verify=False).reregister()
+    assert e["placed"] == [9] and e["refused"] == [] and not e["kept"], e
+
+
 def test_dense_matcher_is_judged_by_sift_matches(fitted10):
     """With cfg.matcher 'dense' the checks count and judge the judge matcher's SIFT matches, never the flow that
     feeds the losses (flow on weak texture agrees with a wrong pose).  The same fit judged on the same SIFT matches

@@ -2233,9 +2233,8 @@ class Optimiser:
         inliers), then a sparse BA over the placed frames (:meth:`lm_ba`, cfg.reregister_iters, cfg.reregister_rounds);
         with cfg.reregister_verify the frame must then pass :meth:`placed_check`, or both are undone (``refused``;
         it is tried again once more frames are placed), until none is left that PnP can place.  The checks then
-        judge again; when they register fewer frames than
-        before, every pose goes back to where it was.  -> the log entry (stage ``reregister``: the frames placed,
-        those refused, registered before / after, kept)."""
+        judge again; when they register fewer frames than before, every pose goes back to where it was.  -> the
+        log entry (stage ``reregister``: the frames placed, those refused, registered before / after, kept)."""
         cfg = self.cfg
         before = [r["frame"] for r in self.quality() if r["registered"]]
         todo = sorted(k for k in self.active if k not in before)

@@ -5,6 +5,7 @@
     python benchmarks/suite.py --only dtu_scan24 --only synth_weak
     python benchmarks/suite.py --scaling            # wall time / peak RSS vs frames and vs resolution
     python benchmarks/suite.py --list               # the cases and their commands
+    python benchmarks/suite.py --reseed 1           # held-out: the synthetic cases with other seeds
 
 Each case runs ``ctnerf-lite run`` as a subprocess (its own wall time and peak RSS, measured by wait4) and,
 when pycolmap is installed (``pip install -e '.[bench]'``), COLMAP on the same images at the same resolution
@@ -343,6 +344,9 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="config override passed to every run (compare a lever on the whole suite)")
     ap.add_argument("--tag", default="", help="name of this variant's run folder and tables (with --set)")
+    ap.add_argument("--reseed", type=int, default=0, metavar="K",
+                    help="held-out sequences: every synthetic case with seed + 100 K (new textures, path phase or "
+                         "free path; the same kind of sequence), the real cases left out; run folder tag reseedK")
     ap.add_argument("--rescore", action="store_true",
                     help="judge finished runs again with the current registration check (no rerun)")
     a = ap.parse_args(argv)
@@ -354,6 +358,9 @@ def main(argv=None) -> int:
         print(scaling(preset, out, a.fresh, threads))
         return 0
     cases = [quick_case(c) if a.quick else c for c in CASES]
+    if a.reseed:  # sequences no default was chosen on: the check that the suite's choices carry
+        cases = [Case(**{**asdict(c), "seed": c.seed + 100 * a.reseed}) for c in cases if not c.shared]
+        a.tag = "-".join(t for t in (f"reseed{a.reseed}", a.tag) if t)
     if a.only:
         unknown = set(a.only) - {c.name for c in cases}
         if unknown:
@@ -382,6 +389,7 @@ def main(argv=None) -> int:
         rows = [rescore(c, r, preset, out, a.tag) for c, r in zip(cases, rows)]
     md = table(rows)
     machine = (f"{os.cpu_count()} CPU cores, preset {preset}{' ' + ' '.join(a.set) if a.set else ''}, "
+               f"{f'seeds + {100 * a.reseed} (held out), ' if a.reseed else ''}"
                f"{time.strftime('%Y-%m-%d')}, "
                f"suite wall {time.perf_counter() - t0:.0f} s")
     print(f"{md}\n\n({machine})")

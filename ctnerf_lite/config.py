@@ -216,6 +216,9 @@ class Config:
     quality_max_sampson_px: float = 0.5
     """... and when the median epipolar (Sampson) error of those matches under the final poses is below this (px).
     Frames that fail are left out of transforms.json and listed in report.json with the reason."""
+    link_min_matches: int = 50
+    """An edge between frames more than 3 apart in the sequence joins two parts of the reconstruction only with at
+    least this many verified matches (far, weak links on repetitive texture are false; 0 = every edge joins)."""
     mv_check: bool = True
     """Beyond the paper: judge the frames that pass the pairwise check again as one reconstruction, by multi-view
     tracks (leave-one-out reprojection; :func:`ctnerf_lite.ctnerf.multiview_check`)."""
@@ -317,7 +320,8 @@ RANGES = {
     "lr_field_post": (1e-9, 1), "lr_pose_post": (1e-12, 0.1), "c2f_incremental": (0, 1), "c2f_post": (0, 1),
     "lr_pose_track": (1e-9, 0.1), "min_edge_matches": (0, 1 << 24), "min_loop_matches": (0, 1 << 24),
     "edge_max_sampson_px": (0, INF),
-    "quality_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF), "mv_max_median_px": (0, INF),
+    "quality_min_matches": (0, 1 << 24), "link_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF),
+    "mv_max_median_px": (0, INF),
     "mv_min_inlier_share": (0, 1), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),
     "warn_min_matches": (0, 1 << 24), "defer_retry_every": (1, 1 << 16), "dense_below": (0, 1 << 24),

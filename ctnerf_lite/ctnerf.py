@@ -1230,6 +1230,7 @@ def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_p
             with torch.no_grad():
                 ds.append(sampson_px(q, p, c2w[key[0]], c2w[key[1]], Ks[key[0]], Ks[key[1]]))
         rec = {"frame": int(i), "matches": int(n), "edges": sorted(set(int(k) for k in nb))}
+        rec["edge_matches"] = [len(pairs[(min(i, e), max(i, e))][0]) for e in rec["edges"]]  # per edge
         if ds:
             d = torch.cat(ds)
             rec["sampson_px_median"] = round(float(d.median()), 3)
@@ -1247,15 +1248,21 @@ def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_p
     return out
 
 
-def connected_check(recs: list) -> list:
+def connected_check(recs: list, weak_below: int = 0, near: int = 3) -> list:
     """One reconstruction, not several: the registered frames are split into connected components by the edges
     between them (each record's ``edges``: the match sets that placed it).  The largest component stays (the
     earliest on a tie); a frame of any other fails, since its placement relative to the main one came only
     through frames that failed their checks, which no check of its own can see (measured on synth_repetitive:
     frames 3-15 and 20-26 registered, joined only through the failed 16-19, and 2.4 deg apart).
+    An edge between frames more than ``near`` apart in the sequence with fewer than ``weak_below`` verified
+    matches (the record's ``edge_matches``) does not join parts: on repetitive texture such far links are false
+    match sets that the poses were bent to agree with (measured on synth_repetitive at seed 204: frames 9-21 and
+    24-29 + 0, each consistent within 0.4 deg, tied only by links 0-10, 16-27, 20-29 of 21-30 matches, frames
+    108-132 deg apart, so the two parts sat 27 deg apart and all 20 frames passed at 14.8 deg).
     recs: :func:`frame_quality` records (updated and returned)."""
     ok = {r["frame"] for r in recs if r["registered"]}
     root = {k: k for k in ok}
+    weak: dict = {}  # (a, b) -> matches of the far, weak links left out
 
     def find(k):
         while root[k] != k:
@@ -1264,8 +1271,12 @@ def connected_check(recs: list) -> list:
         return k
 
     for r in recs:
-        for k in r.get("edges", []):
+        counts = r.get("edge_matches") or [None] * len(r.get("edges", []))
+        for k, m in zip(r.get("edges", []), counts):
             if r["frame"] in ok and k in ok:
+                if m is not None and abs(k - r["frame"]) > near and m < weak_below:
+                    weak[(min(k, r["frame"]), max(k, r["frame"]))] = m
+                    continue
                 root[find(r["frame"])] = find(k)
     comps: dict = {}
     for k in sorted(ok):
@@ -1275,10 +1286,15 @@ def connected_check(recs: list) -> list:
     main = max(comps.values(), key=lambda c: (len(c), -c[0]))
     for r in recs:
         if r["registered"] and r["frame"] not in main:
+            part = comps[find(r["frame"])]
+            links = [f"{a}-{b} ({m})" for (a, b), m in sorted(weak.items())
+                     if (a in part and b in main) or (b in part and a in main)]
+            why = (f" or by far links with few matches (< {weak_below}: {', '.join(links)}), which repetitive "
+                   f"texture makes false") if links else ""
             r.update(registered=False, reason=f"not connected to the main reconstruction (frames {_span(main)}) by "
                                               f"matches between registered frames: its part (frames "
-                                              f"{_span(comps[find(r['frame'])])}) was placed only through frames "
-                                              f"that failed their checks")
+                                              f"{_span(part)}) was placed only through frames that failed their "
+                                              f"checks{why}")
     return recs
 
 
@@ -1343,7 +1359,7 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     (cfg.quality_min_matches, cfg.quality_max_sampson_px), then :func:`connected_check`, then
     :func:`multiview_check` over the sparse pairs that were not ``rejected`` (cfg.mv_*).  -> the records."""
     recs = frame_quality(c2w, Ks, sparse, edges, frames, cfg.quality_max_sampson_px, cfg.quality_min_matches)
-    recs = connected_check(recs)
+    recs = connected_check(recs, cfg.link_min_matches)
     kept = {k: v for k, v in sparse.items() if k not in set(rejected)}
     return multiview_check(recs, c2w, Ks, kept, cfg)
 
@@ -2299,7 +2315,7 @@ class Optimiser:
             edges = self.edges + self.test_edges
             recs = connected_check(frame_quality(self.poses().detach(), self.Ks, self.sparse_pairs(), edges,
                                                  sorted(self.active), self.cfg.polish_max_sampson_px,
-                                                 self.cfg.quality_min_matches))
+                                                 self.cfg.quality_min_matches), self.cfg.link_min_matches)
         else:
             recs = self.quality()
         frames = [r["frame"] for r in recs if r["registered"] and r["frame"] in self.active]

@@ -661,6 +661,34 @@ def test_parts_joined_only_through_a_failed_frame_are_not_one_reconstruction():
     assert [r["frame"] for r in connected_check(recs) if r["registered"]] == [0, 1]
 
 
+@pytest.mark.parametrize("matches, joined", [(30, False), (50, True)])
+def test_connected_check_a_far_weak_link_does_not_join_parts(matches, joined):
+    """Two chains, frames 0-5 and 10-13, tied only by one link 2-12 (ten frames apart): with fewer verified matches
+    than link_min_matches (what a false match set on repetitive texture has) the parts stay apart and the smaller
+    fails, naming the link; with as many it joins them.  Near links (<= 3 frames apart) join whatever their count,
+    and records without per-edge counts are judged as before."""
+    from ctnerf_lite.ctnerf import connected_check
+
+    chain = {k: [k - 1, k + 1] for k in range(6)} | {k: [k - 1, k + 1] for k in range(10, 14)}
+    chain[0], chain[5], chain[10], chain[13] = [1], [4], [11], [12]
+    chain[2], chain[12] = chain[2] + [12], chain[12] + [2]
+
+    def recs(counts=True):
+        return [{"frame": k, "registered": True, "edges": sorted(e),
+                 **({"edge_matches": [matches if abs(j - k) > 3 else 5 for j in sorted(e)]} if counts else {})}
+                for k, e in chain.items()]
+
+    out = {r["frame"]: r for r in connected_check(recs(), weak_below=50)}
+    kept = [k for k in out if out[k]["registered"]]
+    if joined:
+        assert kept == list(chain)
+    else:
+        assert kept == [0, 1, 2, 3, 4, 5]
+        assert "far links with few matches (< 50: 2-12 (30))" in out[12]["reason"], out[12]["reason"]
+    assert all(r["registered"] for r in connected_check(recs(), weak_below=0))
+    assert all(r["registered"] for r in connected_check(recs(counts=False), weak_below=50))
+
+
 def test_chain_warnings_name_low_matches_no_parallax_and_jumps():
     """Exact synthetic chain: cameras stepping 0.1 along x, one step of 1.0 (a jump), one pure rotation (no
     parallax), one pair with 10 matches: each gets its warning and nothing else does."""

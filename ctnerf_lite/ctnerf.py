@@ -1354,12 +1354,13 @@ def chain_warnings(c2w, Ks, pairs: dict, frames: list, min_matches: int = 25, mi
     return out
 
 
-def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, rejected=()) -> list:
+def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, rejected=(), final: bool = True) -> list:
     """The registration verdict of ``frames``: :func:`frame_quality` on the sparse matches of ``edges``
-    (cfg.quality_min_matches, cfg.quality_max_sampson_px), then :func:`connected_check`, then
-    :func:`multiview_check` over the sparse pairs that were not ``rejected`` (cfg.mv_*).  -> the records."""
+    (cfg.quality_min_matches, cfg.quality_max_sampson_px), then :func:`connected_check` (far links with fewer than
+    cfg.link_min_matches matches join no parts in the ``final`` verdict only), then :func:`multiview_check` over
+    the sparse pairs that were not ``rejected`` (cfg.mv_*).  -> the records."""
     recs = frame_quality(c2w, Ks, sparse, edges, frames, cfg.quality_max_sampson_px, cfg.quality_min_matches)
-    recs = connected_check(recs, cfg.link_min_matches)
+    recs = connected_check(recs, cfg.link_min_matches if final else 0)
     kept = {k: v for k, v in sparse.items() if k not in set(rejected)}
     return multiview_check(recs, c2w, Ks, kept, cfg)
 
@@ -2315,7 +2316,7 @@ class Optimiser:
             edges = self.edges + self.test_edges
             recs = connected_check(frame_quality(self.poses().detach(), self.Ks, self.sparse_pairs(), edges,
                                                  sorted(self.active), self.cfg.polish_max_sampson_px,
-                                                 self.cfg.quality_min_matches), self.cfg.link_min_matches)
+                                                 self.cfg.quality_min_matches))
         else:
             recs = self.quality()
         frames = [r["frame"] for r in recs if r["registered"] and r["frame"] in self.active]
@@ -2424,8 +2425,11 @@ class Optimiser:
         self.gen.set_state(s["gen"])
         torch.set_rng_state(s["torch_rng"])
 
-    def quality(self) -> list:
-        """Per-frame registration records of every processed frame (:func:`frame_quality`)."""
+    def quality(self, final: bool = False) -> list:
+        """Per-frame registration records of every processed frame (:func:`judge_registration`).  The ``final``
+        verdict (the result's) also splits parts tied only by far, weak links (cfg.link_min_matches); the run's own
+        decisions (re-registration, its second pass) do not, since re-registration then placed such a part again
+        on the same false tracks (synth_repetitive at seed 204: 29 of 30 frames passed at 4.5 deg)."""
         frames = sorted(set(self.active) | {b for _, b in self.test_edges})
         edges = self.edges + self.test_edges
         if not self.edges:  # a photometric-only baseline (barf) matched nothing: judge it on consecutive pairs
@@ -2433,7 +2437,7 @@ class Optimiser:
             for a, b in edges:
                 self.pair(a, b)
         recs = judge_registration(self.poses().detach(), self.Ks, self.sparse_pairs(), edges, frames, self.cfg,
-                                  self.rejected)
+                                  self.rejected, final)
         recs += [{"frame": int(k), "matches": int(sum(self.n_sparse(a, k) for a in self.active)), "edges": [],
                   "registered": False, "reason": f"deferred and never registered: {why}"}
                  for k, why in self.deferred.items()]
@@ -2446,7 +2450,7 @@ class Optimiser:
     def result(self) -> Result:
         c2w = exact_rotations(self.poses().detach().cpu().double().numpy())  # so every export round-trips
         c2w[sorted(self.deferred)] = np.nan  # no pose: never a guess written as if it were one
-        q = self.quality()
+        q = self.quality(final=True)
         reg = [r["frame"] for r in q if r["registered"]]
         for a, b in zip(reg[:-1], reg[1:]):
             self.pair(a, b)  # consecutive registered frames are judged on their own matches

@@ -661,6 +661,38 @@ def test_parts_joined_only_through_a_failed_frame_are_not_one_reconstruction():
     assert [r["frame"] for r in connected_check(recs) if r["registered"]] == [0, 1]
 
 
+def test_the_final_verdict_alone_splits_parts_tied_by_a_far_weak_link():
+    """Exact chain of 10 cameras (edges i-1, i-2), frame 5 3 deg off and the bridge 4-6 taken away, but a far link
+    1-8 with 30 exact matches: the run's own judgement (re-registration's counts) takes it as a join, the final
+    verdict (cfg.link_min_matches 50) does not, and frames 6-9 fail naming the link."""
+    from ctnerf_lite.config import get_config
+    from ctnerf_lite.ctnerf import judge_registration
+    from data_tools.synth import intrinsics
+
+    rng = np.random.default_rng(5)
+    K = intrinsics(96, 72, 60.0)
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 8], (300, 3))
+    n = 10
+    c2w = np.repeat(np.eye(4)[None], n, 0)
+    c2w[:, 0, 3] = 0.15 * np.arange(n)
+    pairs = {}
+    edges = [(i, j) for i in range(n) for j in (i + 1, i + 2) if j < n and (i, j) != (4, 6)] + [(1, 8)]
+    for a, b in edges:
+        qa, qb = _project_matches(X, c2w[a], c2w[b], K)
+        keep = slice(0, 30) if (a, b) == (1, 8) else slice(None)
+        pairs[(a, b)] = tuple(torch.as_tensor(t[keep], dtype=torch.float32) for t in (qa, qb, np.ones(len(X))))
+    est = c2w.copy()
+    est[5, :3, :3] = cv2_rodrigues([np.radians(3.0), 0, 0])
+    P, Ks = torch.as_tensor(est, dtype=torch.float32), torch.as_tensor(np.repeat(K[None], n, 0), dtype=torch.float32)
+    cfg = get_config("lite", mv_check=False)
+    assert cfg.link_min_matches == 50
+    during = judge_registration(P, Ks, pairs, list(pairs), list(range(n)), cfg, final=False)
+    assert [r["frame"] for r in during if r["registered"]] == [0, 1, 2, 3, 4, 6, 7, 8, 9]
+    final = {r["frame"]: r for r in judge_registration(P, Ks, pairs, list(pairs), list(range(n)), cfg)}
+    assert [k for k in final if final[k]["registered"]] == [0, 1, 2, 3, 4]
+    assert "far links with few matches (< 50: 1-8 (30))" in final[8]["reason"], final[8]["reason"]
+
+
 @pytest.mark.parametrize("matches, joined", [(30, False), (50, True)])
 def test_connected_check_a_far_weak_link_does_not_join_parts(matches, joined):
     """Two chains, frames 0-5 and 10-13, tied only by one link 2-12 (ten frames apart): with fewer verified matches

@@ -616,6 +616,24 @@ def _project_matches(X, c2w_a, c2w_b, K):
     return out
 
 
+def _exact_chain(edges, n: int, cap=None):
+    """n cameras stepping 0.15 along x before 300 random points, and the exact matches of each edge (the first
+    cap[edge] of them where given).  -> (K [3,3], c2w [n,4,4], {edge: (q, p, conf) tensors})."""
+    from data_tools.synth import intrinsics
+
+    rng = np.random.default_rng(5)
+    K = intrinsics(96, 72, 60.0)
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 8], (300, 3))
+    c2w = np.repeat(np.eye(4)[None], n, 0)
+    c2w[:, 0, 3] = 0.15 * np.arange(n)
+    pairs = {}
+    for a, b in edges:
+        qa, qb = _project_matches(X, c2w[a], c2w[b], K)
+        m = (cap or {}).get((a, b), len(X))
+        pairs[(a, b)] = tuple(torch.as_tensor(t[:m], dtype=torch.float32) for t in (qa, qb, np.ones(len(X))))
+    return K, c2w, pairs
+
+
 def test_parts_joined_only_through_a_failed_frame_are_not_one_reconstruction():
     """Exact synthetic chain of 10 cameras with edges i-1 and i-2; frame 5's pose is 3 deg off, so it fails the
     pairwise check, and the edge that bridges it (4-6) is taken away: frames 0-4 and 6-9 both pass
@@ -623,20 +641,9 @@ def test_parts_joined_only_through_a_failed_frame_are_not_one_reconstruction():
     registered; the other fails with the reason; frame 5 keeps its own.  With the bridge 4-6 kept, all of 0-4 and
     6-9 stay registered; of two parts of equal size the earlier one stays."""
     from ctnerf_lite.ctnerf import connected_check, frame_quality
-    from data_tools.synth import intrinsics
 
-    rng = np.random.default_rng(5)
-    K = intrinsics(96, 72, 60.0)
-    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 8], (300, 3))
     n = 10
-    c2w = np.repeat(np.eye(4)[None], n, 0)
-    c2w[:, 0, 3] = 0.15 * np.arange(n)
-    pairs = {}
-    for a in range(n):
-        for b in (a + 1, a + 2):
-            if b < n:
-                qa, qb = _project_matches(X, c2w[a], c2w[b], K)
-                pairs[(a, b)] = tuple(torch.as_tensor(t, dtype=torch.float32) for t in (qa, qb, np.ones(len(X))))
+    K, c2w, pairs = _exact_chain([(a, b) for a in range(n) for b in (a + 1, a + 2) if b < n], n)
     est = c2w.copy()
     est[5, :3, :3] = cv2_rodrigues([np.radians(3.0), 0, 0])  # a tilt: across the (horizontal) epipolar lines
     P, Ks = torch.as_tensor(est, dtype=torch.float32), torch.as_tensor(np.repeat(K[None], n, 0), dtype=torch.float32)
@@ -667,20 +674,10 @@ def test_the_final_verdict_alone_splits_parts_tied_by_a_far_weak_link():
     verdict (cfg.link_min_matches 50) does not, and frames 6-9 fail naming the link."""
     from ctnerf_lite.config import get_config
     from ctnerf_lite.ctnerf import judge_registration
-    from data_tools.synth import intrinsics
 
-    rng = np.random.default_rng(5)
-    K = intrinsics(96, 72, 60.0)
-    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 8], (300, 3))
     n = 10
-    c2w = np.repeat(np.eye(4)[None], n, 0)
-    c2w[:, 0, 3] = 0.15 * np.arange(n)
-    pairs = {}
     edges = [(i, j) for i in range(n) for j in (i + 1, i + 2) if j < n and (i, j) != (4, 6)] + [(1, 8)]
-    for a, b in edges:
-        qa, qb = _project_matches(X, c2w[a], c2w[b], K)
-        keep = slice(0, 30) if (a, b) == (1, 8) else slice(None)
-        pairs[(a, b)] = tuple(torch.as_tensor(t[keep], dtype=torch.float32) for t in (qa, qb, np.ones(len(X))))
+    K, c2w, pairs = _exact_chain(edges, n, cap={(1, 8): 30})
     est = c2w.copy()
     est[5, :3, :3] = cv2_rodrigues([np.radians(3.0), 0, 0])
     P, Ks = torch.as_tensor(est, dtype=torch.float32), torch.as_tensor(np.repeat(K[None], n, 0), dtype=torch.float32)

@@ -217,8 +217,9 @@ class Config:
     """... and when the median epipolar (Sampson) error of those matches under the final poses is below this (px).
     Frames that fail are left out of transforms.json and listed in report.json with the reason."""
     link_min_matches: int = 50
-    """An edge between frames more than 3 apart in the sequence joins two parts of the reconstruction only with at
-    least this many verified matches (far, weak links on repetitive texture are false; 0 = every edge joins)."""
+    """In the final verdict, an edge between frames more than 3 apart in the sequence joins two parts of the
+    reconstruction only with at least this many verified matches (far, weak links on repetitive texture are false;
+    0 = every edge joins)."""
     mv_check: bool = True
     """Beyond the paper: judge the frames that pass the pairwise check again as one reconstruction, by multi-view
     tracks (leave-one-out reprojection; :func:`ctnerf_lite.ctnerf.multiview_check`)."""

@@ -1257,8 +1257,8 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3) -> list:
     An edge between frames more than ``near`` apart in the sequence with fewer than ``weak_below`` verified
     matches (the record's ``edge_matches``) does not join parts: on repetitive texture such far links are false
     match sets that the poses were bent to agree with (measured on synth_repetitive at seed 204: frames 9-21 and
-    24-29 + 0, each consistent within 0.4 deg, tied only by links 0-10, 16-27, 20-29 of 21-30 matches, frames
-    108-132 deg apart, so the two parts sat 27 deg apart and all 20 frames passed at 14.8 deg).
+    24-29 + 0, each consistent within 0.4 deg, tied only by links 0-10, 16-27, 20-29 of 21-30 matches, 108-132
+    deg of the orbit apart, so the two parts sat 27 deg apart and all 20 frames passed at 14.8 deg).
     recs: :func:`frame_quality` records (updated and returned)."""
     ok = {r["frame"] for r in recs if r["registered"]}
     root = {k: k for k in ok}

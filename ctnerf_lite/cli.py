@@ -205,7 +205,7 @@ def cmd_run(a) -> int:
     import numpy as np
     import torch
 
-    from ctnerf_lite.ctnerf import DENSE_MIN_EIG, run
+    from ctnerf_lite.ctnerf import DENSE_MIN_EIG, run, too_few_registered
     from ctnerf_lite.matchers import cached_match, upsample_factor
     from data_tools import load_scene
 
@@ -331,7 +331,7 @@ def cmd_run(a) -> int:
         print(f"warning: {w['message']}", file=sys.stderr)
     if len(report["warnings"]) > 5:
         print(f"warning: {len(report['warnings']) - 5} more warnings in {out / 'report.json'}", file=sys.stderr)
-    if k < max(cfg.n_init + 1, (n + 1) // 2):
+    if too_few_registered(k, n, cfg.n_init):
         print(f"ctnerf-lite: error: {out}: the reconstruction failed: only {k} of {n} frames passed the "
               f"registration check (report.json lists why)", file=sys.stderr)
         return 1

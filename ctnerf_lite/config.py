@@ -220,6 +220,10 @@ class Config:
     """In the final verdict, an edge between frames more than 3 apart in the sequence joins two parts of the
     reconstruction only with at least this many verified matches (far, weak links on repetitive texture are false;
     0 = every edge joins)."""
+    false_match_share: float = 0.3
+    """In the final verdict, when at least this share of the verified match sets was dropped as disagreeing with
+    the poses (repetitive texture or a symmetric scene) and any frame failed, no frame counts as registered
+    (:func:`ctnerf_lite.ctnerf.false_match_check`; 0 = never)."""
     mv_check: bool = True
     """Beyond the paper: judge the frames that pass the pairwise check again as one reconstruction, by multi-view
     tracks (leave-one-out reprojection; :func:`ctnerf_lite.ctnerf.multiview_check`)."""
@@ -321,7 +325,8 @@ RANGES = {
     "lr_field_post": (1e-9, 1), "lr_pose_post": (1e-12, 0.1), "c2f_incremental": (0, 1), "c2f_post": (0, 1),
     "lr_pose_track": (1e-9, 0.1), "min_edge_matches": (0, 1 << 24), "min_loop_matches": (0, 1 << 24),
     "edge_max_sampson_px": (0, INF),
-    "quality_min_matches": (0, 1 << 24), "link_min_matches": (0, 1 << 24), "quality_max_sampson_px": (0, INF),
+    "quality_min_matches": (0, 1 << 24), "link_min_matches": (0, 1 << 24), "false_match_share": (0, 1),
+    "quality_max_sampson_px": (0, INF),
     "mv_max_median_px": (0, INF),
     "mv_min_inlier_share": (0, 1), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),

@@ -1078,6 +1078,12 @@ class Result:
         return [r["frame"] for r in self.quality if r["registered"]]
 
 
+def too_few_registered(registered: int, frames: int, n_init: int) -> bool:
+    """Has the reconstruction failed as a whole?  Fewer than half of its ``frames`` (and than n_init + 1) passed
+    the registration check: the run then exits 1 (``ctnerf-lite run``) and the suite reports it so."""
+    return registered < max(n_init + 1, (frames + 1) // 2)
+
+
 def split_frames(n: int, test_every: int):
     """Held-out frames are every test_every-th one counted from 1 (7, 15, ... for 8) so frame 0 trains."""
     test = [i for i in range(n) if test_every and (i + 1) % test_every == 0]
@@ -1365,6 +1371,33 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     return multiview_check(recs, c2w, Ks, kept, cfg)
 
 
+def false_match_check(recs: list, n_edges: int, rejected, share: float) -> list:
+    """The reconstruction as a whole, where false match sets abound: when ``rejected`` (the verified match sets that
+    :meth:`Optimiser.prune_edges` dropped as disagreeing with the poses) is at least ``share`` of them and the
+    ``n_edges`` kept, and any frame of ``recs`` failed, no frame counts as registered (``share`` 0: never).
+
+    RANSAC verifies a match set by one relative pose; on repetitive texture or a symmetric scene a false set passes
+    that as easily as a true one, and where several agree with each other no check of matches can tell them from
+    the truth.  Measured on the suite and its held-out seeds: 0.53-0.59 of the verified sets dropped on every
+    synth_repetitive run, at most 0.08 on every other case.  Where such a sequence registered every frame (the
+    development seed: 30 of 30 at 0.63 deg) the chain held against them; where frames failed, those that passed
+    can sit on false sets that agree (synth_repetitive at seed 304: 18 passed at 4.7 deg, frames 0-3 9 deg off
+    through one link whose 90 matches fit the true and the wrong pose within 0.4 px).  recs: the final verdict's
+    records, deferred frames included (updated and returned)."""
+    n_rej = len(rejected)
+    failed = [r["frame"] for r in recs if not r["registered"]]
+    if share <= 0 or not failed or not n_rej or n_rej < share * (n_rej + n_edges):
+        return recs
+    why = (f"the reconstruction is unreliable: {n_rej} of {n_rej + n_edges} verified match sets "
+           f"({100 * n_rej / (n_rej + n_edges):.0f} %) disagree with the poses (repetitive texture or a symmetric "
+           f"scene makes false match sets) and frames {_span(sorted(failed))} failed, so the frames that passed may "
+           f"rest on false matches that agree with each other (--set false_match_share=0 judges each frame alone)")
+    for r in recs:
+        if r["registered"]:
+            r.update(registered=False, reason=f"passed its own checks, but {why}")
+    return recs
+
+
 def quality_from_state(state: dict, Ks, cfg) -> list:
     """:meth:`Optimiser.quality` of a checkpoint (``Optimiser.state_dict()``): judge a finished or stopped run again
     with the current checks and ``cfg``'s thresholds.  Ks [N,3,3] (numpy or tensor).  Every processed frame
@@ -1382,6 +1415,7 @@ def quality_from_state(state: dict, Ks, cfg) -> list:
     recs = judge_registration(c2w, Ks, sparse, edges, frames, cfg, state.get("rejected", {}))
     recs += [{"frame": int(k), "matches": 0, "edges": [], "registered": False,
               "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
+    recs = false_match_check(recs, len(state["edges"]), state.get("rejected", {}), cfg.false_match_share)
     return sorted(recs, key=lambda r: r["frame"])
 
 
@@ -1416,8 +1450,18 @@ class Stage:
 
 
 def _span(frames) -> str:
-    f = sorted(frames)
-    return "none" if not f else (f"[{f[0]}..{f[-1]}] ({len(f)})" if len(f) > 3 else str(f))
+    """Frame indices for a message: '[0, 24..29] (7)' (runs of three or more as a..b, the count after more than
+    three), 'none' when empty."""
+    f = sorted(int(k) for k in frames)
+    if len(f) <= 3:
+        return "none" if not f else str(f)
+    runs, start = [], 0
+    for n in range(1, len(f) + 1):
+        if n == len(f) or f[n] != f[n - 1] + 1:
+            run = f[start:n]
+            runs += [f"{run[0]}..{run[-1]}"] if len(run) >= 3 else [str(k) for k in run]
+            start = n
+    return f"[{', '.join(runs)}] ({len(f)})"
 
 
 class Optimiser:
@@ -2441,6 +2485,8 @@ class Optimiser:
         recs += [{"frame": int(k), "matches": int(sum(self.n_sparse(a, k) for a in self.active)), "edges": [],
                   "registered": False, "reason": f"deferred and never registered: {why}"}
                  for k, why in self.deferred.items()]
+        if final:
+            recs = false_match_check(recs, len(self.edges), self.rejected, self.cfg.false_match_share)
         for r in recs:
             r["dense_edges"] = [a if b == r["frame"] else b for a, b in sorted(self.densified) if r["frame"] in (a, b)]
             r["rejected_edges"] = [[a if b == r["frame"] else b, px] for (a, b), px in sorted(self.rejected.items())

@@ -230,6 +230,60 @@ def test_dense_matcher_is_judged_by_sift_matches(fitted10):
     assert [(r["frame"], r["registered"]) for r in again] == [(r["frame"], r["registered"]) for r in recs]
 
 
+@pytest.mark.parametrize("n_rejected, failed, unreliable", [(6, [9], True), (6, [], False), (2, [9], False),
+                                                             (0, [3, 9], False)])
+def test_false_match_check_fails_a_partial_reconstruction_among_many_false_match_sets(n_rejected, failed,
+                                                                                       unreliable):
+    """10 frames over 10 kept edges: with 6 more verified match sets dropped as false (6 of 16, above
+    false_match_share 0.3) and a frame that failed, no frame counts as registered and each one that passed says
+    why; the failed frame keeps its own reason.  All frames registered, 2 dropped sets (17 %) or none: unchanged;
+    share 0: never."""
+    from ctnerf_lite.config import get_config
+    from ctnerf_lite.ctnerf import false_match_check
+
+    share = get_config("lite").false_match_share
+    assert share == 0.3
+
+    def recs():
+        return [{"frame": k, "registered": k not in failed, "reason": "own reason" if k in failed else ""}
+                for k in range(10)]
+
+    rejected = {(k, k + 10): 9.0 for k in range(n_rejected)}
+    out = false_match_check(recs(), 10, rejected, share)
+    if unreliable:
+        assert not any(r["registered"] for r in out)
+        assert out[9]["reason"] == "own reason"
+        assert out[0]["reason"].startswith("passed its own checks, but the reconstruction is unreliable: 6 of 16 "
+                                           "verified match sets (38 %) disagree with the poses"), out[0]["reason"]
+        assert "frames [9] failed" in out[0]["reason"]
+    else:
+        assert [r["registered"] for r in out] == [r["registered"] for r in recs()]
+    assert [r["registered"] for r in false_match_check(recs(), 10, rejected, 0.0)] == [k not in failed
+                                                                                       for k in range(10)]
+
+
+def test_false_match_check_judges_the_final_verdict_only(fitted10):
+    """The fit of 10 frames with frame 9 turned 3 deg and as many match sets dropped as false as it keeps: the
+    run's own judgement (re-registration) fails frame 9 alone, the final verdict (the result's, and a checkpoint's
+    judged again) fails every frame, naming frame 9; with false_match_share 0 the final verdict is the run's."""
+    from ctnerf_lite.ctnerf import quality_from_state
+
+    o = fitted10.fork()
+    P = o.poses().detach()[9].clone()
+    P[:3, :3] = torch.as_tensor(cv2_rodrigues([np.radians(3.0), 0, 0]), dtype=P.dtype) @ P[:3, :3]
+    o.poses.set(9, P)
+    o.rejected = {(k, k + 100): 9.0 for k in range(len(o.edges))}  # as if half of the verified sets were false
+    during = o.quality()
+    assert [r["frame"] for r in during if not r["registered"]] == [9], [r["reason"] for r in during]
+    final = o.quality(final=True)
+    assert not any(r["registered"] for r in final)
+    assert "the reconstruction is unreliable" in final[0]["reason"] and "frames [9] failed" in final[0]["reason"]
+    again = quality_from_state(o.state_dict(), o.Ks, o.cfg)
+    assert [r["registered"] for r in again] == [False] * 10
+    o.cfg = o.cfg.replace(false_match_share=0.0)
+    assert [r["registered"] for r in o.quality(final=True)] == [r["registered"] for r in during]
+
+
 def test_resume_is_exact_and_finished_runs_are_not_redone(orbit96):
     imgs, _, K, _ = orbit96
     cfg = get_config("smoke", **TINY, test_every=0)

@@ -222,8 +222,8 @@ class Config:
     0 = every edge joins)."""
     false_match_share: float = 0.3
     """In the final verdict, when at least this share of the verified match sets was dropped as disagreeing with
-    the poses (repetitive texture or a symmetric scene) and any frame failed, no frame counts as registered
-    (:func:`ctnerf_lite.ctnerf.false_match_check`; 0 = never)."""
+    the poses (repetitive texture or a symmetric scene) and any frame failed, the frames re-registration placed at
+    the end do not count as registered (:func:`ctnerf_lite.ctnerf.false_match_check`; 0 = never)."""
     mv_check: bool = True
     """Beyond the paper: judge the frames that pass the pairwise check again as one reconstruction, by multi-view
     tracks (leave-one-out reprojection; :func:`ctnerf_lite.ctnerf.multiview_check`)."""

@@ -1371,31 +1371,38 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     return multiview_check(recs, c2w, Ks, kept, cfg)
 
 
-def false_match_check(recs: list, n_edges: int, rejected, share: float) -> list:
-    """The reconstruction as a whole, where false match sets abound: when ``rejected`` (the verified match sets that
+REREGISTERED = "re-registered at the end"  # what :meth:`Optimiser.reregister` writes into a frame's init_info
+
+
+def false_match_check(recs: list, n_edges: int, rejected, share: float, placed_late=(), weak_below: int = 0) -> list:
+    """Re-registration's placements, where false match sets abound: when ``rejected`` (the verified match sets that
     :meth:`Optimiser.prune_edges` dropped as disagreeing with the poses) is at least ``share`` of them and the
-    ``n_edges`` kept, and any frame of ``recs`` failed, no frame counts as registered (``share`` 0: never).
+    ``n_edges`` kept, and any frame of ``recs`` failed, the frames of ``placed_late`` (placed at the end by
+    :meth:`Optimiser.reregister`) do not count as registered, and the rest is judged again as one connected part
+    (:func:`connected_check`, ``weak_below``).  ``share`` 0: never.
 
     RANSAC verifies a match set by one relative pose; on repetitive texture or a symmetric scene a false set passes
-    that as easily as a true one, and where several agree with each other no check of matches can tell them from
-    the truth.  Measured on the suite and its held-out seeds: 0.53-0.59 of the verified sets dropped on every
-    synth_repetitive run, at most 0.08 on every other case.  Where such a sequence registered every frame (the
-    development seed: 30 of 30 at 0.63 deg) the chain held against them; where frames failed, those that passed
-    can sit on false sets that agree (synth_repetitive at seed 304: 18 passed at 4.7 deg, frames 0-3 9 deg off
-    through one link whose 90 matches fit the true and the wrong pose within 0.4 px).  recs: the final verdict's
-    records, deferred frames included (updated and returned)."""
+    that as easily as a true one, and where several agree no check of matches can tell them from the truth.
+    Measured on the suite and its held-out seeds: 0.53-0.59 of the verified sets dropped on every synth_repetitive
+    run, at most 0.08 on every other case.  Re-registration places a frame by PnP on tracks, which such sets can
+    carry: synth_repetitive at seed 304 passed 18 frames at 4.7 deg, frames 0-3 placed at the end 9 deg off (PnP on
+    16 inliers) through a link whose 90 matches fit the true and the wrong pose within 0.4 px; the frames the
+    incremental chain had registered, each tracked from its neighbours and checked as it was added, were right.
+    Where every frame registered (the development seed: 30 of 30 at 0.63 deg, three frames re-registered) nothing
+    changes.  recs: the final verdict's records, deferred frames included (updated and returned)."""
     n_rej = len(rejected)
     failed = [r["frame"] for r in recs if not r["registered"]]
-    if share <= 0 or not failed or not n_rej or n_rej < share * (n_rej + n_edges):
+    late = [r["frame"] for r in recs if r["registered"] and r["frame"] in set(placed_late)]
+    if share <= 0 or not failed or not late or not n_rej or n_rej < share * (n_rej + n_edges):
         return recs
-    why = (f"the reconstruction is unreliable: {n_rej} of {n_rej + n_edges} verified match sets "
+    why = (f"placed at the end by re-registration in a scene where {n_rej} of {n_rej + n_edges} verified match sets "
            f"({100 * n_rej / (n_rej + n_edges):.0f} %) disagree with the poses (repetitive texture or a symmetric "
-           f"scene makes false match sets) and frames {_span(sorted(failed))} failed, so the frames that passed may "
-           f"rest on false matches that agree with each other (--set false_match_share=0 judges each frame alone)")
+           f"scene makes false match sets) and frames {_span(sorted(failed))} failed: such a placement can rest on "
+           f"false matches that agree with each other (--set false_match_share=0 keeps it)")
     for r in recs:
-        if r["registered"]:
-            r.update(registered=False, reason=f"passed its own checks, but {why}")
-    return recs
+        if r["frame"] in late:
+            r.update(registered=False, reason=why)
+    return connected_check(recs, weak_below)
 
 
 def quality_from_state(state: dict, Ks, cfg) -> list:
@@ -1415,7 +1422,9 @@ def quality_from_state(state: dict, Ks, cfg) -> list:
     recs = judge_registration(c2w, Ks, sparse, edges, frames, cfg, state.get("rejected", {}))
     recs += [{"frame": int(k), "matches": 0, "edges": [], "registered": False,
               "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
-    recs = false_match_check(recs, len(state["edges"]), state.get("rejected", {}), cfg.false_match_share)
+    late = {k for k, v in state.get("init_info", {}).items() if REREGISTERED in (v or "")}
+    recs = false_match_check(recs, len(state["edges"]), state.get("rejected", {}), cfg.false_match_share, late,
+                             cfg.link_min_matches)
     return sorted(recs, key=lambda r: r["frame"])
 
 
@@ -2324,7 +2333,7 @@ class Optimiser:
                         self.poses.set(j, P1[j])
                     entry["refused"].append(k)
                     continue
-                self.init_info[k] = f"{self.init_info.get(k, '')}; re-registered at the end by PnP " \
+                self.init_info[k] = f"{self.init_info.get(k, '')}; {REREGISTERED} by PnP " \
                                     f"({res[1]}/{len(seen[k])} inliers)"
                 placed.append(k)
                 entry["placed"].append(k)
@@ -2486,7 +2495,9 @@ class Optimiser:
                   "registered": False, "reason": f"deferred and never registered: {why}"}
                  for k, why in self.deferred.items()]
         if final:
-            recs = false_match_check(recs, len(self.edges), self.rejected, self.cfg.false_match_share)
+            late = {k for k, v in self.init_info.items() if REREGISTERED in (v or "")}
+            recs = false_match_check(recs, len(self.edges), self.rejected, self.cfg.false_match_share, late,
+                                     self.cfg.link_min_matches)
         for r in recs:
             r["dense_edges"] = [a if b == r["frame"] else b for a, b in sorted(self.densified) if r["frame"] in (a, b)]
             r["rejected_edges"] = [[a if b == r["frame"] else b, px] for (a, b), px in sorted(self.rejected.items())

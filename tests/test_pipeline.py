@@ -230,14 +230,18 @@ def test_dense_matcher_is_judged_by_sift_matches(fitted10):
     assert [(r["frame"], r["registered"]) for r in again] == [(r["frame"], r["registered"]) for r in recs]
 
 
-@pytest.mark.parametrize("n_rejected, failed, unreliable", [(6, [9], True), (6, [], False), (2, [9], False),
-                                                             (0, [3, 9], False)])
-def test_false_match_check_fails_a_partial_reconstruction_among_many_false_match_sets(n_rejected, failed,
-                                                                                       unreliable):
-    """10 frames over 10 kept edges: with 6 more verified match sets dropped as false (6 of 16, above
-    false_match_share 0.3) and a frame that failed, no frame counts as registered and each one that passed says
-    why; the failed frame keeps its own reason.  All frames registered, 2 dropped sets (17 %) or none: unchanged;
-    share 0: never."""
+@pytest.mark.parametrize("n_rejected, failed, late, kept", [
+    (6, [9], [0, 1, 2], [3, 4, 5, 6, 7, 8]),  # 6 of 16 sets dropped, a frame failed: the late ones go
+    (6, [9], [4], [0, 1, 2, 3]),  # one in the middle: the parts 0-3 and 5-8 tie, the earlier stays
+    (6, [], [0, 1, 2], list(range(10))),  # every frame registered: nothing changes
+    (2, [9], [0, 1, 2], list(range(9))),  # 2 of 12 dropped (17 %): nothing changes
+    (6, [9], [], list(range(9))),  # nothing placed late: nothing changes
+])
+def test_false_match_check_drops_late_placements_among_many_false_match_sets(n_rejected, failed, late, kept):
+    """A chain of 10 frames (edges k-1, k+1) over 10 kept edges: with 6 more verified match sets dropped as false (6
+    of 16, at least false_match_share 0.3) and a frame that failed, the frames re-registration placed at the end
+    fail with the reason and the rest is judged again as one connected part; the failed frame keeps its own
+    reason.  share 0: never."""
     from ctnerf_lite.config import get_config
     from ctnerf_lite.ctnerf import false_match_check
 
@@ -245,41 +249,45 @@ def test_false_match_check_fails_a_partial_reconstruction_among_many_false_match
     assert share == 0.3
 
     def recs():
-        return [{"frame": k, "registered": k not in failed, "reason": "own reason" if k in failed else ""}
-                for k in range(10)]
+        return [{"frame": k, "registered": k not in failed, "reason": "own reason" if k in failed else "",
+                 "edges": [j for j in (k - 1, k + 1) if 0 <= j < 10]} for k in range(10)]
 
     rejected = {(k, k + 10): 9.0 for k in range(n_rejected)}
-    out = false_match_check(recs(), 10, rejected, share)
-    if unreliable:
-        assert not any(r["registered"] for r in out)
-        assert out[9]["reason"] == "own reason"
-        assert out[0]["reason"].startswith("passed its own checks, but the reconstruction is unreliable: 6 of 16 "
-                                           "verified match sets (38 %) disagree with the poses"), out[0]["reason"]
-        assert "frames [9] failed" in out[0]["reason"]
-    else:
-        assert [r["registered"] for r in out] == [r["registered"] for r in recs()]
-    assert [r["registered"] for r in false_match_check(recs(), 10, rejected, 0.0)] == [k not in failed
-                                                                                       for k in range(10)]
+    out = false_match_check(recs(), 10, rejected, share, late)
+    assert [r["frame"] for r in out if r["registered"]] == kept
+    if kept != [r["frame"] for r in recs() if r["registered"]]:
+        assert all(out[k]["reason"] == "own reason" for k in failed)
+        assert out[late[0]]["reason"].startswith("placed at the end by re-registration in a scene where 6 of 16 "
+                                                 "verified match sets (38 %) disagree with the poses"), out[late[0]]
+        assert "frames [9] failed" in out[late[0]]["reason"]
+    if late == [4]:
+        assert out[5]["reason"].startswith("not connected to the main reconstruction (frames [0..3] (4))")
+    assert [r["registered"] for r in false_match_check(recs(), 10, rejected, 0.0, late)] == [k not in failed
+                                                                                             for k in range(10)]
 
 
 def test_false_match_check_judges_the_final_verdict_only(fitted10):
-    """The fit of 10 frames with frame 9 turned 3 deg and as many match sets dropped as false as it keeps: the
-    run's own judgement (re-registration) fails frame 9 alone, the final verdict (the result's, and a checkpoint's
-    judged again) fails every frame, naming frame 9; with false_match_share 0 the final verdict is the run's."""
-    from ctnerf_lite.ctnerf import quality_from_state
+    """The fit of 10 frames with frame 9 turned 3 deg, frames 0-2 marked as placed by re-registration and as many
+    match sets dropped as false as it keeps: the run's own judgement (re-registration's) fails frame 9 alone, the
+    final verdict (the result's, and a checkpoint's judged again) also frames 0-2, naming frame 9; with
+    false_match_share 0 the final verdict is the run's."""
+    from ctnerf_lite.ctnerf import REREGISTERED, quality_from_state
 
     o = fitted10.fork()
     P = o.poses().detach()[9].clone()
     P[:3, :3] = torch.as_tensor(cv2_rodrigues([np.radians(3.0), 0, 0]), dtype=P.dtype) @ P[:3, :3]
     o.poses.set(9, P)
+    for k in (0, 1, 2):
+        o.init_info[k] = f"{o.init_info.get(k, '')}; {REREGISTERED} by PnP (20/30 inliers)"
     o.rejected = {(k, k + 100): 9.0 for k in range(len(o.edges))}  # as if half of the verified sets were false
     during = o.quality()
     assert [r["frame"] for r in during if not r["registered"]] == [9], [r["reason"] for r in during]
     final = o.quality(final=True)
-    assert not any(r["registered"] for r in final)
-    assert "the reconstruction is unreliable" in final[0]["reason"] and "frames [9] failed" in final[0]["reason"]
+    assert [r["frame"] for r in final if not r["registered"]] == [0, 1, 2, 9]
+    assert final[0]["reason"].startswith("placed at the end by re-registration") and "frames [9] failed" in \
+        final[0]["reason"]
     again = quality_from_state(o.state_dict(), o.Ks, o.cfg)
-    assert [r["registered"] for r in again] == [False] * 10
+    assert [r["registered"] for r in again] == [r["registered"] for r in final]
     o.cfg = o.cfg.replace(false_match_share=0.0)
     assert [r["registered"] for r in o.quality(final=True)] == [r["registered"] for r in during]
 

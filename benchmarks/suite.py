@@ -199,7 +199,7 @@ def rescore(c: Case, row: dict, preset: str, out: Path, tag: str = "") -> dict:
 
     run_dir = out / "runs" / (preset + (f"-{tag}" if tag else "")) / c.name
     ck = run_dir / "checkpoint.pt"
-    if not ck.is_file() or row.get("rot_mean") is None:
+    if not ck.is_file() or row.get("exit") not in (0, 1):  # a run that crashed has nothing to judge
         return row
     state = torch.load(ck, map_location="cpu", weights_only=False)
     scene = load_scene(data_path(c, out))

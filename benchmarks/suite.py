@@ -215,9 +215,9 @@ def rescore(c: Case, row: dict, preset: str, out: Path, tag: str = "") -> dict:
     e_all, e_reg = errors(c2w, scene.c2w), errors(c2w, scene.c2w, reg)
     row = dict(row, registered=len(reg), rot_mean_all=e_all["rot_mean"], rescored=True,
                unregistered=[r["frame"] for r in q if not r["registered"]])
-    if row.get("exit") in (0, 1):  # the exit status ctnerf-lite run would give with today's verdict
-        row["exit"] = int(too_few_registered(len(reg), len(scene), state["config"].get("n_init", cfg.n_init)))
-        row["status"] = "ok" if row["exit"] == 0 else "exit 1"
+    # the exit status ctnerf-lite run would give with today's verdict
+    row["exit"] = int(too_few_registered(len(reg), len(scene), state["config"].get("n_init", cfg.n_init)))
+    row["status"] = "ok" if row["exit"] == 0 else "exit 1"
     row.update(rot_mean=e_reg["rot_mean"], rot_median=e_reg["rot_median"], trans_rel=e_reg["trans_rel"])
     return row
 

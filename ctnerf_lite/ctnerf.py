@@ -1392,7 +1392,8 @@ def false_match_check(recs: list, n_edges: int, rejected, share: float, placed_l
     changes.  recs: the final verdict's records, deferred frames included (updated and returned)."""
     n_rej = len(rejected)
     failed = [r["frame"] for r in recs if not r["registered"]]
-    late = [r["frame"] for r in recs if r["registered"] and r["frame"] in set(placed_late)]
+    placed_late = set(placed_late)
+    late = [r["frame"] for r in recs if r["registered"] and r["frame"] in placed_late]
     if share <= 0 or not failed or not late or not n_rej or n_rej < share * (n_rej + n_edges):
         return recs
     why = (f"placed at the end by re-registration in a scene where {n_rej} of {n_rej + n_edges} verified match sets "
@@ -2480,7 +2481,8 @@ class Optimiser:
 
     def quality(self, final: bool = False) -> list:
         """Per-frame registration records of every processed frame (:func:`judge_registration`).  The ``final``
-        verdict (the result's) also splits parts tied only by far, weak links (cfg.link_min_matches); the run's own
+        verdict (the result's) also splits parts tied only by far, weak links (cfg.link_min_matches) and takes out
+        re-registration's placements where false match sets abound (:func:`false_match_check`); the run's own
         decisions (re-registration, its second pass) do not, since re-registration then placed such a part again
         on the same false tracks (synth_repetitive at seed 204: 29 of 30 frames passed at 4.5 deg)."""
         frames = sorted(set(self.active) | {b for _, b in self.test_edges})

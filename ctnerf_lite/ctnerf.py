@@ -1223,7 +1223,7 @@ def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_p
     """
     out = []
     for i in frames:
-        ds, n, nb = [], 0, []
+        ds, n, nb, per = [], 0, [], {}
         for a, b in edges:
             if i not in (a, b):
                 continue
@@ -1235,8 +1235,10 @@ def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_p
             nb.append(b if a == i else a)
             with torch.no_grad():
                 ds.append(sampson_px(q, p, c2w[key[0]], c2w[key[1]], Ks[key[0]], Ks[key[1]]))
+            per[nb[-1]] = round(float(ds[-1].median()), 3)
         rec = {"frame": int(i), "matches": int(n), "edges": sorted(set(int(k) for k in nb))}
         rec["edge_matches"] = [len(pairs[(min(i, e), max(i, e))][0]) for e in rec["edges"]]  # per edge
+        rec["edge_sampson_px"] = [per[e] for e in rec["edges"]]  # per edge: its own matches' median
         if ds:
             d = torch.cat(ds)
             rec["sampson_px_median"] = round(float(d.median()), 3)
@@ -1254,7 +1256,7 @@ def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_p
     return out
 
 
-def connected_check(recs: list, weak_below: int = 0, near: int = 3) -> list:
+def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px: float = 0.0) -> list:
     """One reconstruction, not several: the registered frames are split into connected components by the edges
     between them (each record's ``edges``: the match sets that placed it).  The largest component stays (the
     earliest on a tie); a frame of any other fails, since its placement relative to the main one came only
@@ -1265,10 +1267,16 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3) -> list:
     match sets that the poses were bent to agree with (measured on synth_repetitive at seed 204: frames 9-21 and
     24-29 + 0, each consistent within 0.4 deg, tied only by links 0-10, 16-27, 20-29 of 21-30 matches, 108-132
     deg of the orbit apart, so the two parts sat 27 deg apart and all 20 frames passed at 14.8 deg).
+    With ``link_max_px`` > 0 an edge whose own matches' median epipolar error (the record's ``edge_sampson_px``)
+    is above it does not join parts either: a frame's check pools its edges, so one link that disagrees with the
+    poses hides among its good ones (measured on synth_repetitive at seed 504: frames 0-9 and 10-18, each within
+    1.1 deg of the truth aligned on itself, 9.3 deg apart through link 9-10, whose 79 matches sit at 0.61 px under
+    the run's poses and 0.17 px under the true ones; frames 9 and 10 passed at 0.37 px).
     recs: :func:`frame_quality` records (updated and returned)."""
     ok = {r["frame"] for r in recs if r["registered"]}
     root = {k: k for k in ok}
     weak: dict = {}  # (a, b) -> matches of the far, weak links left out
+    off: dict = {}  # (a, b) -> median px of the links whose own matches disagree with the poses
 
     def find(k):
         while root[k] != k:
@@ -1278,10 +1286,15 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3) -> list:
 
     for r in recs:
         counts = r.get("edge_matches") or [None] * len(r.get("edges", []))
-        for k, m in zip(r.get("edges", []), counts):
+        errs = r.get("edge_sampson_px") or [None] * len(r.get("edges", []))
+        for k, m, px in zip(r.get("edges", []), counts, errs):
             if r["frame"] in ok and k in ok:
+                key = (min(k, r["frame"]), max(k, r["frame"]))
                 if m is not None and abs(k - r["frame"]) > near and m < weak_below:
-                    weak[(min(k, r["frame"]), max(k, r["frame"]))] = m
+                    weak[key] = m
+                    continue
+                if px is not None and link_max_px > 0 and px > link_max_px:
+                    off[key] = px
                     continue
                 root[find(r["frame"])] = find(k)
     comps: dict = {}
@@ -1293,10 +1306,17 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3) -> list:
     for r in recs:
         if r["registered"] and r["frame"] not in main:
             part = comps[find(r["frame"])]
-            links = [f"{a}-{b} ({m})" for (a, b), m in sorted(weak.items())
-                     if (a in part and b in main) or (b in part and a in main)]
+            def across(d):
+                return [(a, b, v) for (a, b), v in sorted(d.items()) if (a in part and b in main) or
+                        (b in part and a in main)]
+
+            links = [f"{a}-{b} ({m})" for a, b, m in across(weak)]
             why = (f" or by far links with few matches (< {weak_below}: {', '.join(links)}), which repetitive "
                    f"texture makes false") if links else ""
+            bent = [f"{a}-{b} ({px:.2f} px)" for a, b, px in across(off)]
+            why += (f" or by links whose own matches disagree with the poses (median epipolar error > "
+                    f"{link_max_px} px: {', '.join(bent)}): the two parts are bent against each other "
+                    f"there") if bent else ""
             r.update(registered=False, reason=f"not connected to the main reconstruction (frames {_span(main)}) by "
                                               f"matches between registered frames: its part (frames "
                                               f"{_span(part)}) was placed only through frames that failed their "
@@ -1366,7 +1386,8 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     cfg.link_min_matches matches join no parts in the ``final`` verdict only), then :func:`multiview_check` over
     the sparse pairs that were not ``rejected`` (cfg.mv_*).  -> the records."""
     recs = frame_quality(c2w, Ks, sparse, edges, frames, cfg.quality_max_sampson_px, cfg.quality_min_matches)
-    recs = connected_check(recs, cfg.link_min_matches if final else 0)
+    recs = connected_check(recs, cfg.link_min_matches if final else 0,
+                           link_max_px=cfg.link_max_sampson_px if final else 0.0)
     kept = {k: v for k, v in sparse.items() if k not in set(rejected)}
     return multiview_check(recs, c2w, Ks, kept, cfg)
 
@@ -1374,12 +1395,13 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
 REREGISTERED = "re-registered at the end"  # what :meth:`Optimiser.reregister` writes into a frame's init_info
 
 
-def false_match_check(recs: list, n_edges: int, rejected, share: float, placed_late=(), weak_below: int = 0) -> list:
+def false_match_check(recs: list, n_edges: int, rejected, share: float, placed_late=(), weak_below: int = 0,
+                      link_max_px: float = 0.0) -> list:
     """Re-registration's placements, where false match sets abound: when ``rejected`` (the verified match sets that
     :meth:`Optimiser.prune_edges` dropped as disagreeing with the poses) is at least ``share`` of them and the
     ``n_edges`` kept, and any frame of ``recs`` failed, the frames of ``placed_late`` (placed at the end by
     :meth:`Optimiser.reregister`) do not count as registered, and the rest is judged again as one connected part
-    (:func:`connected_check`, ``weak_below``).  ``share`` 0: never.
+    (:func:`connected_check`, ``weak_below``, ``link_max_px``).  ``share`` 0: never.
 
     RANSAC verifies a match set by one relative pose; on repetitive texture or a symmetric scene a false set passes
     that as easily as a true one, and where several agree no check of matches can tell them from the truth.
@@ -1403,7 +1425,7 @@ def false_match_check(recs: list, n_edges: int, rejected, share: float, placed_l
     for r in recs:
         if r["frame"] in late:
             r.update(registered=False, reason=why)
-    return connected_check(recs, weak_below)
+    return connected_check(recs, weak_below, link_max_px=link_max_px)
 
 
 def quality_from_state(state: dict, Ks, cfg) -> list:
@@ -1425,7 +1447,7 @@ def quality_from_state(state: dict, Ks, cfg) -> list:
               "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
     late = {k for k, v in state.get("init_info", {}).items() if REREGISTERED in (v or "")}
     recs = false_match_check(recs, len(state["edges"]), state.get("rejected", {}), cfg.false_match_share, late,
-                             cfg.link_min_matches)
+                             cfg.link_min_matches, cfg.link_max_sampson_px)
     return sorted(recs, key=lambda r: r["frame"])
 
 
@@ -2499,7 +2521,7 @@ class Optimiser:
         if final:
             late = {k for k, v in self.init_info.items() if REREGISTERED in (v or "")}
             recs = false_match_check(recs, len(self.edges), self.rejected, self.cfg.false_match_share, late,
-                                     self.cfg.link_min_matches)
+                                     self.cfg.link_min_matches, self.cfg.link_max_sampson_px)
         for r in recs:
             r["dense_edges"] = [a if b == r["frame"] else b for a, b in sorted(self.densified) if r["frame"] in (a, b)]
             r["rejected_edges"] = [[a if b == r["frame"] else b, px] for (a, b), px in sorted(self.rejected.items())

@@ -752,6 +752,39 @@ def test_the_final_verdict_alone_splits_parts_tied_by_a_far_weak_link():
     assert "far links with few matches (< 50: 1-8 (30))" in final[8]["reason"], final[8]["reason"]
 
 
+@pytest.mark.parametrize("link_max_px, final, joined", [(0.5, True, False), (0.0, True, True), (0.5, False, True)])
+def test_a_link_whose_own_matches_disagree_does_not_join_parts(link_max_px, final, joined):
+    """Exact chain of 10 cameras (edges i-1, i-2) with one link across frames 5 and 6 (4-6 and 5-7 taken away);
+    frames 6-9 turned together by 3 deg about frame 6's centre, so every edge within 0-5 and within 6-9 is exact
+    and only link 5-6 is off.  Frames 5 and 6 each pool it with two exact edges and pass; in the final verdict
+    (cfg.link_max_sampson_px 0.5) the link joins nothing and frames 6-9 fail naming it; with 0, or during the
+    run, the ten frames stay one reconstruction."""
+    from ctnerf_lite.config import get_config
+    from ctnerf_lite.ctnerf import judge_registration
+
+    n = 10
+    edges = [(i, j) for i in range(n) for j in (i + 1, i + 2) if j < n and (i, j) not in ((4, 6), (5, 7))]
+    K, c2w, pairs = _exact_chain(edges, n)
+    est = c2w.copy()
+    T = np.eye(4)
+    T[:3, :3] = cv2_rodrigues([np.radians(3.0), 0, 0])
+    T[:3, 3] = c2w[6, :3, 3] - T[:3, :3] @ c2w[6, :3, 3]  # about frame 6's centre
+    est[6:] = T @ c2w[6:]
+    P, Ks = torch.as_tensor(est, dtype=torch.float32), torch.as_tensor(np.repeat(K[None], n, 0), dtype=torch.float32)
+    cfg = get_config("lite", mv_check=False, link_max_sampson_px=link_max_px)
+    recs = {r["frame"]: r for r in judge_registration(P, Ks, pairs, edges, list(range(n)), cfg, final=final)}
+    assert recs[5]["edge_sampson_px"][recs[5]["edges"].index(6)] > 1.0  # the link itself is off ...
+    assert max(recs[5]["edge_sampson_px"][:2]) < 1e-3 and recs[5]["sampson_px_median"] < 1e-3  # ... its frames not
+    kept = [k for k in recs if recs[k]["registered"]]
+    if joined:
+        assert kept == list(range(n))
+    else:
+        assert kept == [0, 1, 2, 3, 4, 5]
+        for k in (6, 7, 8, 9):
+            assert "links whose own matches disagree with the poses" in recs[k]["reason"], recs[k]["reason"]
+            assert "5-6 (" in recs[k]["reason"] and "[6..9] (4)" in recs[k]["reason"]
+
+
 @pytest.mark.parametrize("matches, joined", [(30, False), (50, True)])
 def test_connected_check_a_far_weak_link_does_not_join_parts(matches, joined):
     """Two chains, frames 0-5 and 10-13, tied only by one link 2-12 (ten frames apart): with fewer verified matches

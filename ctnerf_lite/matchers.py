@@ -122,6 +122,27 @@ def match_descriptors(d1: np.ndarray, d2: np.ndarray, ratio: float = 0.8, mutual
     return i1.numpy(), j[i1].numpy(), (d_1[i1] / d_2[i1]).numpy().astype(np.float64)
 
 
+def find_fundamental(q: np.ndarray, p: np.ndarray, px: float = 1.0, conf: float = 0.9999, iters: int = 10000):
+    """Fundamental matrix of matches q [M,2] -> p [M,2] by MAGSAC (OpenCV USAC), inliers within ``px``.
+
+    OpenCV's USAC estimators (5.x) stop on an assertion (``!model.empty()`` in ``setModelParameters``) for some
+    match sets that are nearly all on one homography: a near-planar view pair with a short baseline (measured on
+    a dark-background orbit at 2 deg steps: 192 of 216 correct matches, 0.06 px from their true epipolar lines,
+    within 1 px of one homography; every USAC variant raised, classic RANSAC kept 216).  For those the classic
+    RANSAC with the same threshold decides the inliers instead of ending the run.
+    -> (F [3,3] or None, inlier mask [M] bool)."""
+    import cv2
+
+    q, p = np.ascontiguousarray(q, np.float64), np.ascontiguousarray(p, np.float64)
+    try:
+        F, inl = cv2.findFundamentalMat(q, p, cv2.USAC_MAGSAC, px, conf, iters)
+    except cv2.error:
+        F, inl = cv2.findFundamentalMat(q, p, cv2.FM_RANSAC, px, conf, iters)
+    if inl is None or F is None or F.shape != (3, 3):
+        return None, np.zeros(len(q), bool)
+    return F, inl.ravel().astype(bool)
+
+
 def match_sift(img1, img2, ratio: float = 0.8, ransac_px: float = 1.0, upsample_below: int = 480,
                contrast: float = 0.005, mutual: bool = True, max_keypoints: int = 4000, return_index: bool = False,
                precise_upscale: bool = False):
@@ -130,7 +151,6 @@ def match_sift(img1, img2, ratio: float = 0.8, ransac_px: float = 1.0, upsample_
     With ``return_index`` also the keypoint indices (i1 [M], i2 [M]) into each image's ``sift_features``;
     ``precise_upscale`` as in :func:`sift_features`.
     """
-    import cv2
 
     (k1, d1), (k2, d2) = (sift_features(x, upsample_below, contrast, max_keypoints, precise_upscale)
                           for x in (img1, img2))
@@ -140,10 +160,9 @@ def match_sift(img1, img2, ratio: float = 0.8, ransac_px: float = 1.0, upsample_
     if len(i1) < 8:
         return empty
     q, p, conf = k1[i1], k2[i2], 1.0 - r
-    _F, inl = cv2.findFundamentalMat(q, p, cv2.USAC_MAGSAC, ransac_px, 0.9999, 10000)
-    if inl is None:
+    _F, keep = find_fundamental(q, p, ransac_px)
+    if not keep.any():
         return empty
-    keep = inl.ravel().astype(bool)
     out = (q[keep], p[keep], conf[keep])
     return out + ((i1[keep], i2[keep]) if return_index else ())
 
@@ -216,8 +235,8 @@ def match_dense(img1, img2, stride: int = 1, sigma_px: float = 0.5, epipolar_px:
     if epipolar_px > 0:
         qs_, ps_, _ = match_sift(a, b, upsample_below=upsample_below)
         if len(qs_) >= 8:
-            Fm, _ = cv2.findFundamentalMat(qs_, ps_, cv2.USAC_MAGSAC, 1.0, 0.9999, 10000)
-            if Fm is not None and Fm.shape == (3, 3):
+            Fm, _ = find_fundamental(qs_, ps_, 1.0)
+            if Fm is not None:
                 conf = conf * (_sampson(Fm, q, p) < epipolar_px)
     keep = conf > 1e-3
     return q[keep], p[keep], conf[keep]

@@ -1,4 +1,6 @@
 """Correspondences: accuracy against exact matches, the pixel convention, the cache, learned matchers."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -151,3 +153,55 @@ def test_dense_matches_only_where_the_image_has_texture(orbit_small):
     q, _, _ = match(a, b, "dense", epipolar_px=0, min_eig=1e-3)
     q0, _, _ = match(a, b, "dense", epipolar_px=0)
     assert inside(q) == 0 and inside(q0) > 1000 and len(q) > 1000, (inside(q), inside(q0), len(q))
+
+
+def test_fundamental_on_a_set_usac_cannot_fit_keeps_the_inliers():
+    """SIFT matches of frames 15 and 17 of a dark-background orbit at 2 deg steps (``ctnerf-lite synth OUT
+    --variant dark --frames 40 --arc-deg 80 --seed 33``, before the ratio-test survivors were verified): nearly all
+    on one homography, where OpenCV 5.1's USAC stops on an assertion (it ended a run).  find_fundamental keeps
+    the correct ones (0.06 px from their true epipolar lines) instead of raising."""
+    from ctnerf_lite.matchers import find_fundamental
+
+    d = np.load(Path(__file__).parent / "data" / "usac_degenerate_pair.npz")
+    F, keep = find_fundamental(d["q"], d["p"], 1.0)
+    assert F is not None and F.shape == (3, 3)
+    assert keep.dtype == bool and len(keep) == len(d["q"]) == 220
+    assert keep.sum() >= 200
+
+
+def test_fundamental_falls_back_to_ransac_only_when_usac_raises(monkeypatch):
+    """Exact matches of a random scene with 20 % outliers: MAGSAC keeps the exact ones and few outliers; when it
+    raises (monkeypatched), classic RANSAC at the same threshold does the same."""
+    import cv2
+
+    from ctnerf_lite import matchers
+    from data_tools.synth import intrinsics
+
+    rng = np.random.default_rng(0)
+    K = intrinsics(160, 120, 60.0)
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 8], (200, 3))
+    R = cv2.Rodrigues(np.array([0.02, 0.1, 0.0]))[0]
+    t = np.array([-0.4, 0.05, 0.1])
+    q = (K @ X.T).T
+    q = q[:, :2] / q[:, 2:]
+    p = (K @ (R @ X.T + t[:, None])).T
+    p = p[:, :2] / p[:, 2:]
+    p[:40] = rng.uniform([0, 0], [160, 120], (40, 2))  # outliers
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    Ft = np.linalg.inv(K).T @ tx @ R @ np.linalg.inv(K)  # the true fundamental matrix
+    d = matchers._sampson(Ft, q, p)  # px from the true epipolar lines: 0 for the exact matches
+    assert (d[40:] < 1e-6).all() and (d[:40] > 2).sum() >= 30
+    _, keep = matchers.find_fundamental(q, p, 1.0)
+    assert keep[40:].mean() > 0.97 and keep[:40].sum() <= 4  # an outlier can fall within 1 px of the estimate
+    real, calls = cv2.findFundamentalMat, []
+
+    def usac_raises(a, b, method, *args):
+        calls.append(method)
+        if method == cv2.USAC_MAGSAC:
+            raise cv2.error("setModelParameters: !model.empty()")
+        return real(a, b, method, *args)
+
+    monkeypatch.setattr(cv2, "findFundamentalMat", usac_raises)
+    F, keep2 = matchers.find_fundamental(q, p, 1.0)
+    assert calls == [cv2.USAC_MAGSAC, cv2.FM_RANSAC]
+    assert F is not None and keep2[40:].mean() > 0.97 and keep2[:40].sum() <= 4

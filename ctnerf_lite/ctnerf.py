@@ -1121,7 +1121,10 @@ def essential_init(q, p, K: np.ndarray, K2: np.ndarray | None = None):
         f = float(np.mean([K[0, 0], K[1, 1], K2[0, 0], K2[1, 1]]))
         a, b = _normalised(a, K) * f, _normalised(b, K2) * f
         K = np.array([[f, 0, 0], [0, f, 0], [0, 0, 1.0]])
-    E, inl = cv2.findEssentialMat(a, b, K, cv2.USAC_MAGSAC, 0.999, 1.0)
+    try:
+        E, inl = cv2.findEssentialMat(a, b, K, cv2.USAC_MAGSAC, 0.999, 1.0)
+    except cv2.error:  # USAC's assertion on some near-planar sets (:func:`ctnerf_lite.matchers.find_fundamental`)
+        E, inl = cv2.findEssentialMat(a, b, K, cv2.RANSAC, 0.999, 1.0)
     if E is None or E.shape != (3, 3):
         return None
     n, R, t, mask = cv2.recoverPose(E, a, b, K, mask=inl.copy())

@@ -482,6 +482,26 @@ def test_pose_inits_recover_a_known_pose():
     assert centre_given_rotation(X[:4], p[:4], K, c2w[:3, :3]) is None  # too few points
 
 
+def test_essential_init_where_usac_raises_uses_ransac(monkeypatch):
+    """OpenCV's USAC can stop on an assertion for a near-planar match set (tests/test_matchers.py); there the
+    essential matrix comes from classic RANSAC at the same threshold, and the known pose is still recovered."""
+    import cv2
+
+    K, X, q, p, c2w, rng = _points_and_view()
+    real, calls = cv2.findEssentialMat, []
+
+    def usac_raises(a, b, K_, method, *args):
+        calls.append(method)
+        if method == cv2.USAC_MAGSAC:
+            raise cv2.error("setModelParameters: !model.empty()")
+        return real(a, b, K_, method, *args)
+
+    monkeypatch.setattr(cv2, "findEssentialMat", usac_raises)
+    rel, _, n_inl, _ = essential_init(q, p + rng.normal(0, 0.2, p.shape), K)
+    assert calls == [cv2.USAC_MAGSAC, cv2.RANSAC]
+    assert rotation_error_deg(rel[:3, :3], c2w[:3, :3]) < 0.3 and n_inl >= 0.9 * len(X)
+
+
 def test_best_track_init_runs_and_reports_its_choice(orbit96):
     imgs, _, K, _ = orbit96
     cfg = get_config("smoke", **TINY, test_every=0, track_init="best")

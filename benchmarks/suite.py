@@ -56,6 +56,8 @@ class Case:
     """Synthetic: number of frames."""
     size: tuple = (160, 120)
     """Synthetic: (width, height)."""
+    arc_deg: float = 360.0
+    """Synthetic orbit: the span of the path in degrees (frames are arc / frames apart)."""
     seed: int = 1
     """Synthetic: seed (textures, path); never 0, the scene the project was first tuned on."""
     run_args: list = field(default_factory=list)
@@ -66,6 +68,9 @@ CASES = [
     Case("lego_orbit", "object on white, 14 deg steps, rising", shared="lego_orbit"),
     Case("templeRing", "real, dark background, 24 deg FOV", shared="middlebury_templeRing",
          run_args=["--width", "320"]),
+    Case("templeRing_every3", "real, dark background, 23 deg steps", shared="middlebury_templeRing",
+         run_args=["--width", "320", "--stride", "3"]),
+    Case("lego_every2", "object on white, 29 deg steps, rising", shared="lego_orbit", run_args=["--stride", "2"]),
     Case("llff_fern", "real, forward-facing, foliage", shared="llff_fern", run_args=["--width", "400"]),
     Case("dtu_scan24", "real, rows over a sphere, per-frame K", shared="dtu_scan24"),
     Case("synth_orbit", "room orbit, 12 deg steps", seed=1),
@@ -80,6 +85,8 @@ CASES = [
     Case("synth_96x72", "low resolution 96x72", size=(96, 72), seed=10),
     Case("synth_320x240", "320x240, free path", trajectory="free", size=(320, 240), seed=11),
     Case("synth_protocol", "paper protocol: every 8th held out", seed=12, run_args=["--test-every", "8"]),
+    Case("synth_smallsteps", "object on black, 2 deg steps (40 frames)", variant="dark", frames=40, arc_deg=80.0,
+         seed=13),
 ]
 
 
@@ -103,16 +110,28 @@ def data_path(c: Case, out: Path) -> Path | None:
     if c.shared:
         p = SHARED / c.shared
         return p if p.is_dir() else None
-    p = out / "data" / f"{c.trajectory}_{c.variant}_{c.frames}_{c.size[0]}x{c.size[1]}_s{c.seed}"
+    arc = f"_arc{c.arc_deg:g}" if c.arc_deg != 360 else ""
+    p = out / "data" / f"{c.trajectory}_{c.variant}_{c.frames}_{c.size[0]}x{c.size[1]}{arc}_s{c.seed}"
     if not (p / "transforms.json").is_file():
         from data_tools.synth import write_synthetic
 
-        write_synthetic(p, c.trajectory, c.frames, c.size, c.seed, variant=c.variant)
+        write_synthetic(p, c.trajectory, c.frames, c.size, c.seed, variant=c.variant, arc_deg=c.arc_deg)
     return p
 
 
 def _opt(args: list, name: str):
     return args[args.index(name) + 1] if name in args else None
+
+
+def scene_as_run(c: Case, data: Path):
+    """The case's frames as ``ctnerf-lite run`` reads them with its arguments (--stride, --max-frames, --width)."""
+    from ctnerf_lite.cli import frames_of
+    from data_tools import load_scene
+
+    m = _opt(c.run_args, "--max-frames")
+    scene = frames_of(load_scene(data), int(_opt(c.run_args, "--stride") or 1), int(m) if m else None)
+    w = _opt(c.run_args, "--width")
+    return scene.resized(width=int(w)) if w else scene
 
 
 def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads: int,
@@ -159,13 +178,8 @@ def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads
     else:
         tail = (log / f"{preset}_{c.name}.log").read_text().strip().splitlines()[-1:]
         row["status"] = f"failed (exit {row['exit']}): {tail[0][:120] if tail else ''}"
-    from data_tools import load_scene
 
-    scene = load_scene(data)
-    if _opt(c.run_args, "--max-frames"):
-        scene = scene.subset(slice(0, int(_opt(c.run_args, "--max-frames"))))
-    w = _opt(c.run_args, "--width")
-    scene = scene.resized(width=int(w)) if w else scene
+    scene = scene_as_run(c, data)
     row["size"] = f"{scene.size[0]}x{scene.size[1]}"
     row["frames"] = len(scene)
     if colmap:
@@ -195,18 +209,13 @@ def rescore(c: Case, row: dict, preset: str, out: Path, tag: str = "") -> dict:
 
     from ctnerf_lite.config import get_config
     from ctnerf_lite.ctnerf import compose_update, quality_from_state, too_few_registered
-    from data_tools import load_scene
 
     run_dir = out / "runs" / (preset + (f"-{tag}" if tag else "")) / c.name
     ck = run_dir / "checkpoint.pt"
     if not ck.is_file() or row.get("exit") not in (0, 1):  # a run that crashed has nothing to judge
         return row
     state = torch.load(ck, map_location="cpu", weights_only=False)
-    scene = load_scene(data_path(c, out))
-    if _opt(c.run_args, "--max-frames"):
-        scene = scene.subset(slice(0, int(_opt(c.run_args, "--max-frames"))))
-    w = _opt(c.run_args, "--width")
-    scene = scene.resized(width=int(w)) if w else scene
+    scene = scene_as_run(c, data_path(c, out))
     cfg = get_config(preset)
     q = quality_from_state(state, scene.Ks, cfg)
     reg = [r["frame"] for r in q if r["registered"]]

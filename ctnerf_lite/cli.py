@@ -103,6 +103,14 @@ def write_log(path: Path, log: list):
     path.write_text("".join(json.dumps(e) + "\n" for e in log))
 
 
+def frames_of(scene, stride: int = 1, max_frames: int | None = None):
+    """The frames a run uses: every ``stride``-th of the sequence (a video thinned), then the first
+    ``max_frames`` of those."""
+    if stride > 1:
+        scene = scene.subset(slice(0, None, stride))
+    return scene.subset(slice(0, max_frames)) if max_frames else scene
+
+
 def input_fingerprint(a, scene) -> dict:
     """What a checkpoint was made from: the resolved data path, the frame names, the size, a hash of the images
     and the reading options.  --resume refuses when any differs."""
@@ -113,7 +121,7 @@ def input_fingerprint(a, scene) -> dict:
     h = hashlib.sha1(np.ascontiguousarray(scene.images).tobytes()).hexdigest()
     return {"data": str(Path(a.data).resolve()), "names": list(scene.names), "size": list(scene.size),
             "images_sha1": h, "width": a.width, "downscale": a.downscale, "max_frames": a.max_frames,
-            "fov_deg": a.fov_deg}
+            "fov_deg": a.fov_deg, **({"stride": a.stride} if a.stride > 1 else {})}
 
 
 def load_checkpoint(ck: Path) -> dict:
@@ -217,9 +225,9 @@ def cmd_run(a) -> int:
     if a.max_frames is not None and a.max_frames < cfg.n_init + 1:
         raise UsageError(f"--max-frames {a.max_frames}: must be at least N_init + 1 = {cfg.n_init + 1}")
     # validate everything before any work or any file is written
-    full = load_scene(a.data, fov_deg=a.fov_deg)
-    if a.max_frames:
-        full = full.subset(slice(0, a.max_frames))
+    if a.stride < 1:
+        raise UsageError(f"--stride {a.stride}: must be at least 1")
+    full = frames_of(load_scene(a.data, fov_deg=a.fov_deg), a.stride, a.max_frames)
     scene = full.resized(width=a.width, downscale=None if a.width is not None else a.downscale)
     if cfg.match_max_width and full.size[0] > max(cfg.match_max_width, scene.size[0]):
         full = full.resized(width=max(cfg.match_max_width, scene.size[0]))  # HD input: match at a bounded width
@@ -355,9 +363,7 @@ def _run_scene(out: Path, data: str | None):
     data = data or fp.get("data")
     if not data:
         raise UsageError(f"{out}: pass DATA (the run's checkpoint does not name it)")
-    scene = load_scene(data, fov_deg=fp.get("fov_deg"))  # exactly as cmd_run reads it
-    if fp.get("max_frames"):
-        scene = scene.subset(slice(0, fp["max_frames"]))
+    scene = frames_of(load_scene(data, fov_deg=fp.get("fov_deg")), fp.get("stride", 1), fp.get("max_frames"))
     scene = scene.resized(width=fp.get("width"), downscale=None if fp.get("width") else (fp.get("downscale") or 1))
     if fp.get("images_sha1"):
         h = hashlib.sha1(np.ascontiguousarray(scene.images).tobytes()).hexdigest()
@@ -473,6 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--downscale", type=float, default=1)
     r.add_argument("--width", type=int, default=None)
+    r.add_argument("--stride", type=int, default=1, help="use every N-th frame of the sequence (before --max-frames)")
     r.add_argument("--max-frames", type=int, default=None)
     r.add_argument("--fov-deg", type=float, default=None, help="horizontal field of view for a plain image folder")
     r.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")

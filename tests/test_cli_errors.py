@@ -26,6 +26,8 @@ def _run(capsys, *args):
 CASES = [  # (name, extra arguments, exit code, words the one line must contain)
     ("too few frames", ["--max-frames", "3"], 2, ["--max-frames 3", "at least"]),
     ("max-frames 0", ["--max-frames", "0"], 2, ["--max-frames 0"]),
+    ("stride 0", ["--stride", "0"], 2, ["--stride 0", "at least 1"]),
+    ("stride leaves too few", ["--stride", "2"], 2, ["3 frames", "needs at least"]),
     ("unknown field", ["--set=nonexistent_field=1"], 2, ["unknown config field", "nonexistent_field"]),
     ("wrong type", ["--set=n_samples=abc"], 2, ["n_samples", "expected int"]),
     ("out of range", ["--set=lr_pose=1e6"], 2, ["lr_pose", "allowed range"]),

@@ -171,3 +171,16 @@ def test_matching_resolution_is_capped_for_wide_input(data, tmp_path, capsys):
     assert matching_at("own", "--width", "32") == "64x48"
     assert matching_at("capped", "--width", "32", "--set=match_max_width=48") == "48x36"
     assert matching_at("not-below-training", "--width", "40", "--set=match_max_width=16") == "40x30"
+
+
+def test_stride_thins_the_sequence_and_eval_reads_it_the_same(data, tmp_path, capsys):
+    """--stride 2 on the 7-frame orbit runs on frames 0, 2, 4, 6 (24 deg apart): transforms.json names those
+    images, and ``eval`` (the checkpoint's fingerprint) reads the same frames back; a plain run's checkpoint does
+    not carry the key, so older checkpoints still resume."""
+    out, _, tj = _run(tmp_path, capsys, data, "stride", "--stride", "2")
+    names = [json.loads((data / "transforms.json").read_text())["frames"][k]["file_path"] for k in (0, 2, 4, 6)]
+    assert [f["file_path"] for f in tj["frames"]] == names
+    assert main(["eval", str(out), "--json", "--iters", "0"]) == 0
+    assert json.loads(capsys.readouterr().out)["n_frames"] == 4
+    fp = torch.load(out / "checkpoint.pt", weights_only=False)["fingerprint"]
+    assert fp["stride"] == 2 and fp["names"] == [n.split("/")[-1].rsplit(".", 1)[0] for n in names]

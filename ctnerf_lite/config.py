@@ -220,9 +220,9 @@ class Config:
     """In the final verdict, an edge between frames more than 3 apart in the sequence joins two parts of the
     reconstruction only with at least this many verified matches (far, weak links on repetitive texture are false;
     0 = every edge joins)."""
-    link_max_sampson_px: float = 0.5
-    """... and an edge joins them only when its own matches' median epipolar error under the final poses is at
-    most this (px): a frame's check pools its edges, so one bent link hides among good ones (0 = every edge joins)."""
+    link_check: bool = True
+    """... and an edge joins them only when its own matches' median epipolar error under the final poses is within
+    quality_max_sampson_px: a frame's check pools its edges, so one bent link hides among good ones."""
     false_match_share: float = 0.3
     """In the final verdict, when at least this share of the verified match sets was dropped as disagreeing with
     the poses (repetitive texture or a symmetric scene) and any frame failed, the frames re-registration placed at
@@ -329,7 +329,6 @@ RANGES = {
     "lr_pose_track": (1e-9, 0.1), "min_edge_matches": (0, 1 << 24), "min_loop_matches": (0, 1 << 24),
     "edge_max_sampson_px": (0, INF),
     "quality_min_matches": (0, 1 << 24), "link_min_matches": (0, 1 << 24), "false_match_share": (0, 1),
-    "link_max_sampson_px": (0, INF),
     "quality_max_sampson_px": (0, INF),
     "mv_max_median_px": (0, INF),
     "mv_min_inlier_share": (0, 1), "mv_frame_px": (0, INF),

@@ -1386,11 +1386,12 @@ def chain_warnings(c2w, Ks, pairs: dict, frames: list, min_matches: int = 25, mi
 def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, rejected=(), final: bool = True) -> list:
     """The registration verdict of ``frames``: :func:`frame_quality` on the sparse matches of ``edges``
     (cfg.quality_min_matches, cfg.quality_max_sampson_px), then :func:`connected_check` (far links with fewer than
-    cfg.link_min_matches matches join no parts in the ``final`` verdict only), then :func:`multiview_check` over
+    cfg.link_min_matches matches, and with cfg.link_check links whose own matches are beyond
+    cfg.quality_max_sampson_px, join no parts in the ``final`` verdict only), then :func:`multiview_check` over
     the sparse pairs that were not ``rejected`` (cfg.mv_*).  -> the records."""
     recs = frame_quality(c2w, Ks, sparse, edges, frames, cfg.quality_max_sampson_px, cfg.quality_min_matches)
     recs = connected_check(recs, cfg.link_min_matches if final else 0,
-                           link_max_px=cfg.link_max_sampson_px if final else 0.0)
+                           link_max_px=cfg.quality_max_sampson_px if final and cfg.link_check else 0.0)
     kept = {k: v for k, v in sparse.items() if k not in set(rejected)}
     return multiview_check(recs, c2w, Ks, kept, cfg)
 
@@ -1450,7 +1451,7 @@ def quality_from_state(state: dict, Ks, cfg) -> list:
               "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
     late = {k for k, v in state.get("init_info", {}).items() if REREGISTERED in (v or "")}
     recs = false_match_check(recs, len(state["edges"]), state.get("rejected", {}), cfg.false_match_share, late,
-                             cfg.link_min_matches, cfg.link_max_sampson_px)
+                             cfg.link_min_matches, cfg.quality_max_sampson_px if cfg.link_check else 0.0)
     return sorted(recs, key=lambda r: r["frame"])
 
 
@@ -2524,7 +2525,8 @@ class Optimiser:
         if final:
             late = {k for k, v in self.init_info.items() if REREGISTERED in (v or "")}
             recs = false_match_check(recs, len(self.edges), self.rejected, self.cfg.false_match_share, late,
-                                     self.cfg.link_min_matches, self.cfg.link_max_sampson_px)
+                                     self.cfg.link_min_matches,
+                                     self.cfg.quality_max_sampson_px if self.cfg.link_check else 0.0)
         for r in recs:
             r["dense_edges"] = [a if b == r["frame"] else b for a, b in sorted(self.densified) if r["frame"] in (a, b)]
             r["rejected_edges"] = [[a if b == r["frame"] else b, px] for (a, b), px in sorted(self.rejected.items())

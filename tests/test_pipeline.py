@@ -772,13 +772,13 @@ def test_the_final_verdict_alone_splits_parts_tied_by_a_far_weak_link():
     assert "far links with few matches (< 50: 1-8 (30))" in final[8]["reason"], final[8]["reason"]
 
 
-@pytest.mark.parametrize("link_max_px, final, joined", [(0.5, True, False), (0.0, True, True), (0.5, False, True)])
-def test_a_link_whose_own_matches_disagree_does_not_join_parts(link_max_px, final, joined):
+@pytest.mark.parametrize("link_check, final, joined", [(True, True, False), (False, True, True), (True, False, True)])
+def test_a_link_whose_own_matches_disagree_does_not_join_parts(link_check, final, joined):
     """Exact chain of 10 cameras (edges i-1, i-2) with one link across frames 5 and 6 (4-6 and 5-7 taken away);
     frames 6-9 turned together by 3 deg about frame 6's centre, so every edge within 0-5 and within 6-9 is exact
     and only link 5-6 is off.  Frames 5 and 6 each pool it with two exact edges and pass; in the final verdict
-    (cfg.link_max_sampson_px 0.5) the link joins nothing and frames 6-9 fail naming it; with 0, or during the
-    run, the ten frames stay one reconstruction."""
+    (cfg.link_check: within the check's own quality_max_sampson_px, 0.5) the link joins nothing and frames 6-9 fail
+    naming it; without it, or during the run, the ten frames stay one reconstruction."""
     from ctnerf_lite.config import get_config
     from ctnerf_lite.ctnerf import judge_registration
 
@@ -791,7 +791,8 @@ def test_a_link_whose_own_matches_disagree_does_not_join_parts(link_max_px, fina
     T[:3, 3] = c2w[6, :3, 3] - T[:3, :3] @ c2w[6, :3, 3]  # about frame 6's centre
     est[6:] = T @ c2w[6:]
     P, Ks = torch.as_tensor(est, dtype=torch.float32), torch.as_tensor(np.repeat(K[None], n, 0), dtype=torch.float32)
-    cfg = get_config("lite", mv_check=False, link_max_sampson_px=link_max_px)
+    cfg = get_config("lite", mv_check=False, link_check=link_check)
+    assert cfg.quality_max_sampson_px == 0.5
     recs = {r["frame"]: r for r in judge_registration(P, Ks, pairs, edges, list(range(n)), cfg, final=final)}
     assert recs[5]["edge_sampson_px"][recs[5]["edges"].index(6)] > 1.0  # the link itself is off ...
     assert max(recs[5]["edge_sampson_px"][:2]) < 1e-3 and recs[5]["sampson_px_median"] < 1e-3  # ... its frames not

@@ -193,6 +193,7 @@ def align_sim3(est_c2w, gt_c2w, with_rotation: bool = False) -> Sim3:
     return Sim3(s, R, my - s * R @ mx)
 
 
+
 def exact_rotations(c2w: np.ndarray) -> np.ndarray:
     """c2w [N,4,4] float64 with each rotation replaced by its nearest rotation (SVD): float32 composition leaves
     ~1e-7 of non-orthogonality, which written files would carry (exports then round-trip only to 1e-7)."""
@@ -1383,6 +1384,13 @@ def chain_warnings(c2w, Ks, pairs: dict, frames: list, min_matches: int = 25, mi
     return out
 
 
+def link_max_px(cfg) -> float:
+    """The median epipolar error (px) beyond which a link's own matches join no parts in the final verdict
+    (:func:`connected_check`): the registration check's own cfg.quality_max_sampson_px with cfg.link_check, else
+    0 (off)."""
+    return cfg.quality_max_sampson_px if cfg.link_check else 0.0
+
+
 def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, rejected=(), final: bool = True) -> list:
     """The registration verdict of ``frames``: :func:`frame_quality` on the sparse matches of ``edges``
     (cfg.quality_min_matches, cfg.quality_max_sampson_px), then :func:`connected_check` (far links with fewer than
@@ -1391,7 +1399,7 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     the sparse pairs that were not ``rejected`` (cfg.mv_*).  -> the records."""
     recs = frame_quality(c2w, Ks, sparse, edges, frames, cfg.quality_max_sampson_px, cfg.quality_min_matches)
     recs = connected_check(recs, cfg.link_min_matches if final else 0,
-                           link_max_px=cfg.quality_max_sampson_px if final and cfg.link_check else 0.0)
+                           link_max_px=link_max_px(cfg) if final else 0.0)
     kept = {k: v for k, v in sparse.items() if k not in set(rejected)}
     return multiview_check(recs, c2w, Ks, kept, cfg)
 
@@ -1451,7 +1459,7 @@ def quality_from_state(state: dict, Ks, cfg) -> list:
               "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
     late = {k for k, v in state.get("init_info", {}).items() if REREGISTERED in (v or "")}
     recs = false_match_check(recs, len(state["edges"]), state.get("rejected", {}), cfg.false_match_share, late,
-                             cfg.link_min_matches, cfg.quality_max_sampson_px if cfg.link_check else 0.0)
+                             cfg.link_min_matches, link_max_px(cfg))
     return sorted(recs, key=lambda r: r["frame"])
 
 
@@ -2525,8 +2533,7 @@ class Optimiser:
         if final:
             late = {k for k, v in self.init_info.items() if REREGISTERED in (v or "")}
             recs = false_match_check(recs, len(self.edges), self.rejected, self.cfg.false_match_share, late,
-                                     self.cfg.link_min_matches,
-                                     self.cfg.quality_max_sampson_px if self.cfg.link_check else 0.0)
+                                     self.cfg.link_min_matches, link_max_px(self.cfg))
         for r in recs:
             r["dense_edges"] = [a if b == r["frame"] else b for a, b in sorted(self.densified) if r["frame"] in (a, b)]
             r["rejected_edges"] = [[a if b == r["frame"] else b, px] for (a, b), px in sorted(self.rejected.items())

@@ -176,11 +176,12 @@ def evaluate_poses(res, gt_c2w) -> dict:
     """Pose errors against ground truth, Sim(3)-aligned on the registered training frames' centres.
 
     The headline errors are over the registered frames (as COLMAP's are over its registered images);
-    ``rot_mean_all_deg`` includes the frames that failed the quality check.
+    ``rot_mean_all_deg`` includes the frames that failed the quality check; ``align_rot_sd_deg`` is how firmly
+    the centres fix the alignment's rotation (:func:`ctnerf_lite.ctnerf.alignment_rotation_sd_deg`).
     """
     import numpy as np
 
-    from ctnerf_lite.ctnerf import align_sim3, pose_errors
+    from ctnerf_lite.ctnerf import align_sim3, alignment_rotation_sd_deg, pose_errors
 
     reg = res.registered
     tr = [i for i in res.train if i in reg]
@@ -189,6 +190,7 @@ def evaluate_poses(res, gt_c2w) -> dict:
         tr = [i for i in res.train if i in posed]
     sim = align_sim3(res.c2w[tr], gt_c2w[tr])
     err = pose_errors(res.c2w, gt_c2w, align=sim)
+    sd = alignment_rotation_sd_deg(res.c2w[tr], gt_c2w[tr], sim)  # how firmly those centres fix its rotation
     C = gt_c2w[:, :3, 3]
     extent = float(np.linalg.norm(C.max(0) - C.min(0)))
     idx = np.array(reg if reg else posed, int)
@@ -202,6 +204,7 @@ def evaluate_poses(res, gt_c2w) -> dict:
             "rot_mean_train_deg": float(err["rot_deg"][tr].mean()),
             "rot_mean_test_deg": float(err["rot_deg"][te].mean()) if len(te) else None,
             "rot_max_deg": float(err["rot_deg"][idx].max()),
+            "align_rot_sd_deg": sd if np.isfinite(sd) else None,  # None: too few centres to tell
             "rot_deg": [round(float(v), 4) if np.isfinite(v) else None for v in err["rot_deg"]],
             "trans": [round(float(v), 5) if np.isfinite(v) else None for v in err["trans"]]}
 
@@ -329,7 +332,14 @@ def cmd_run(a) -> int:
         msg += (f"\nvs ground truth (Sim(3)-aligned, registered frames): mean rotation error "
                 f"{metrics['rot_mean_deg']:.2f} deg, mean centre error {100 * metrics['trans_rel']:.2f} % of the "
                 f"trajectory extent")
+        sd = metrics["align_rot_sd_deg"]
+        msg += f"; the centres fix the alignment's rotation to +- {sd:.2f} deg" if sd is not None else ""
     print(msg)
+    if scene.c2w is not None and (metrics["align_rot_sd_deg"] or 0) > max(0.5 * metrics["rot_mean_deg"], 0.1):
+        print(f"warning: the registered frames' centres fix the Sim(3) alignment's rotation only to +- "
+              f"{metrics['align_rot_sd_deg']:.2f} deg (they lie close to a line or span little of the path): the "
+              f"rotation errors above say as much about that fit as about the poses; `ctnerf-lite eval --align "
+              f"sim3-rot` also aligns the orientations", file=sys.stderr)
     if report["unregistered"]:
         names = ", ".join(f"{u['name']} ({u['reason']})" for u in report["unregistered"][:5])
         more = f" and {len(report['unregistered']) - 5} more" if len(report["unregistered"]) > 5 else ""

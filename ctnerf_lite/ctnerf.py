@@ -193,6 +193,27 @@ def align_sim3(est_c2w, gt_c2w, with_rotation: bool = False) -> Sim3:
     return Sim3(s, R, my - s * R @ mx)
 
 
+def alignment_rotation_sd_deg(est_c2w, gt_c2w, sim: Sim3) -> float:
+    """How firmly the camera centres fix the rotation of their Sim(3) alignment (:func:`align_sim3`, centres only):
+    the standard deviation, in degrees, of the fitted rotation about its worst-constrained axis.
+
+    est_c2w, gt_c2w [N,4,4] (the frames the alignment was fitted on), ``sim`` that fit.  With the residuals r_i of
+    the aligned centres (isotropic noise sigma per coordinate, 3N - 7 degrees of freedom) and the ground-truth
+    centres y_i about their mean, a small turn w moves the fit by [y_i]x w, so w has the covariance
+    sigma^2 (sum |y_i|^2 I - y_i y_i^T)^-1: centres on a ring fix every axis; centres nearly on a line leave the
+    turn about that line free, and rotation errors after such an alignment say more about the fit than the
+    poses.  A lower bound when the residuals are systematic.  -> degrees (inf with fewer than 3 frames)."""
+    X, Y = _np64(est_c2w)[:, :3, 3], _np64(gt_c2w)[:, :3, 3]
+    dof = 3 * len(X) - 7
+    if dof <= 0:
+        return float("inf")
+    r = sim.apply_points(X) - Y  # [N,3]
+    sigma2 = float((r ** 2).sum() / dof)
+    Yc = Y - Y.mean(0)
+    inertia = (Yc ** 2).sum() * np.eye(3) - Yc.T @ Yc  # [3,3]
+    lam = float(np.linalg.eigvalsh(inertia)[0])
+    return float(np.degrees(np.sqrt(sigma2 / lam))) if lam > 0 else float("inf")
+
 
 def exact_rotations(c2w: np.ndarray) -> np.ndarray:
     """c2w [N,4,4] float64 with each rotation replaced by its nearest rotation (SVD): float32 composition leaves

@@ -32,6 +32,7 @@ from .ctnerf import (
     Optimiser,
     Sim3,
     align_sim3,
+    alignment_rotation_sd_deg,
     make_optimiser,
     pose_errors,
     psnr,
@@ -85,6 +86,8 @@ def pose_report(est_c2w: np.ndarray, gt_c2w: np.ndarray, names: list, align: str
     if len(fit) < 3:
         raise ValueError(f"only {len(fit)} frames have an estimate: too few to align (3 needed)")
     sim = align_sim3(est_c2w[fit], gt_c2w[fit], with_rotation=align == "sim3-rot")
+    # how firmly the centres fix that alignment's rotation (sim3 only: sim3-rot also fits the orientations)
+    sd = alignment_rotation_sd_deg(est_c2w[fit], gt_c2w[fit], sim) if align == "sim3" else None
     e = pose_errors(est_c2w[ok], gt_c2w[ok], align=sim)
     C = gt_c2w[:, :3, 3]
     extent = float(np.linalg.norm(C.max(0) - C.min(0)))
@@ -95,7 +98,8 @@ def pose_report(est_c2w: np.ndarray, gt_c2w: np.ndarray, names: list, align: str
     return {"n_frames": len(names), "registered": int(len(ok)), "align": align,
             "rot_err_deg_mean": float(e["rot_deg"].mean()), "rot_err_deg_median": float(np.median(e["rot_deg"])),
             "trans_err_mean": float(e["trans"].mean()), "trans_err_rel_mean": float(e["trans"].mean() / extent),
-            "trans_err_w2c_mean": float(e["trans_w2c_mean"]), "extent": extent, "per_frame": per, "sim3": sim}
+            "trans_err_w2c_mean": float(e["trans_w2c_mean"]), "extent": extent, "align_rot_sd_deg": sd,
+            "per_frame": per, "sim3": sim}
 
 
 # --------------------------------------------------------------------------------------------- image metrics
@@ -271,7 +275,9 @@ def summary_line(r: dict) -> str:
     if r.get("rot_err_deg_mean") is not None:
         parts += [f"rotation {r['rot_err_deg_mean']:.3f} deg (median {r['rot_err_deg_median']:.3f})",
                   f"centre {r['trans_err_mean']:.4g} ({100 * r['trans_err_rel_mean']:.2f} % of extent)",
-                  f"w2c t {r['trans_err_w2c_mean']:.4g} [{r['align']}]"]
+                  f"w2c t {r['trans_err_w2c_mean']:.4g} [{r['align']}"
+                  + (f", rotation fixed to +- {r['align_rot_sd_deg']:.3f} deg]" if r.get("align_rot_sd_deg") is not None
+                     else "]")]
     for key, label in (("test", "test"), ("train_views", "train views")):
         t = r.get(key)
         if t:

@@ -6,6 +6,7 @@ from kornia.geometry.liegroup import So3
 
 from ctnerf_lite.ctnerf import (
     align_sim3,
+    alignment_rotation_sd_deg,
     backproject,
     compose_update,
     pixel_grid,
@@ -149,6 +150,53 @@ def test_pose_errors_rotation_in_degrees():
     err = pose_errors(est, gt)
     assert err["rot_deg"][3] == pytest.approx(2.0, abs=1e-6)
     assert np.delete(err["rot_deg"], 3).max() < 1e-6
+
+
+def _cameras_at(C):
+    """Cameras (identity orientation) at centres C [N,3]."""
+    P = np.tile(np.eye(4), (len(C), 1, 1))
+    P[:, :3, 3] = C
+    return P
+
+
+@pytest.mark.parametrize("shape", ["shallow arc", "ring"])
+def test_alignment_rotation_sd_predicts_the_spread_of_fits(shape):
+    """Monte Carlo reference: fit noisy copies of the same centres many times; the turn of the fitted rotation
+    about its worst-constrained axis spreads as alignment_rotation_sd_deg says (within sampling error)."""
+    u = np.linspace(-1, 1, 8)
+    if shape == "shallow arc":  # nearly a line along x: the turn about x is loose
+        C = np.stack([3 * u, 0.08 * (1 - u ** 2), 0.03 * u ** 3], 1)
+    else:
+        th = np.pi * (u + 1)
+        C = np.stack([2 * np.cos(th), 2 * np.sin(th), 0.3 * np.sin(2 * th)], 1)
+    gt = _cameras_at(C)
+    Yc = C - C.mean(0)
+    w_eig, V = np.linalg.eigh((Yc ** 2).sum() * np.eye(3) - Yc.T @ Yc)
+    axis = V[:, 0]  # the worst-constrained axis
+    rng, sigma = np.random.default_rng(0), 0.01
+    turns, predicted = [], []
+    for _ in range(1500):
+        est = _cameras_at(C + rng.normal(0, sigma, C.shape))
+        sim = align_sim3(est, gt)
+        turns.append(np.degrees(so3_log(torch.tensor(sim.R)).numpy() @ axis))  # the fit's turn about that axis
+        predicted.append(alignment_rotation_sd_deg(est, gt, sim))
+    sd_exact = np.degrees(sigma / np.sqrt(w_eig[0]))  # the known noise, the known geometry
+    assert np.std(turns) == pytest.approx(sd_exact, rel=0.06)  # 1500 samples: ~2 % sampling error
+    assert np.mean(predicted) == pytest.approx(sd_exact, rel=0.06)  # estimated from the residuals alone
+    if shape == "shallow arc":
+        assert np.mean(predicted) > 1.0  # 1 cm of noise on a 6 m arc: ~7 deg about its chord
+    else:
+        assert np.mean(predicted) < 0.3
+
+
+def test_alignment_rotation_sd_is_zero_on_exact_and_infinite_on_too_few_centres():
+    gt = _trajectory(10)
+    s, R, t = _random_sim3(3)
+    est = gt.copy()
+    est[:, :3, :3] = R.T @ gt[:, :3, :3]
+    est[:, :3, 3] = (gt[:, :3, 3] - t) @ R / s
+    assert alignment_rotation_sd_deg(est, gt, align_sim3(est, gt)) < 1e-6
+    assert alignment_rotation_sd_deg(est[:2], gt[:2], align_sim3(est[:2], gt[:2])) == float("inf")
 
 
 def test_align_sim3_rejects_degenerate_input():

@@ -96,21 +96,24 @@ def errors(est_c2w: np.ndarray, gt_c2w: np.ndarray, frames=None) -> dict:
     """Sim(3)-aligned errors over the frames with a finite estimate (or ``frames``, a subset of those).
 
     -> rot_mean, rot_median (degrees), trans_rel (mean centre error / extent of *all* GT centres), n, align_sd (how
-    firmly the centres fix the alignment's rotation, degrees: :func:`ctnerf_lite.alignment_rotation_sd_deg`).
+    firmly the centres fix the alignment's rotation, degrees: :func:`ctnerf_lite.alignment_rotation_sd_deg`),
+    rel_rot_mean (every pair's relative rotation error, no alignment).
     """
-    from ctnerf_lite.ctnerf import align_sim3, alignment_rotation_sd_deg, pose_errors
+    from ctnerf_lite.ctnerf import align_sim3, alignment_rotation_sd_deg, pose_errors, relative_rotation_errors_deg
 
     ok = np.isfinite(est_c2w.reshape(len(est_c2w), -1)).all(1)
     idx = np.flatnonzero(ok) if frames is None else np.array(sorted(set(frames) & set(np.flatnonzero(ok))), int)
     if len(idx) < 3:
-        return {"rot_mean": None, "rot_median": None, "trans_rel": None, "n": int(len(idx)), "align_sd": None}
+        return {"rot_mean": None, "rot_median": None, "trans_rel": None, "n": int(len(idx)), "align_sd": None,
+                "rel_rot_mean": None}
     sim = align_sim3(est_c2w[idx], gt_c2w[idx])
     e = pose_errors(est_c2w[idx], gt_c2w[idx], align=sim)
     C = gt_c2w[:, :3, 3]
     extent = float(np.linalg.norm(C.max(0) - C.min(0)))
     return {"rot_mean": float(e["rot_deg"].mean()), "rot_median": float(np.median(e["rot_deg"])),
             "trans_rel": float(e["trans"].mean() / extent), "n": int(len(idx)),
-            "align_sd": alignment_rotation_sd_deg(est_c2w[idx], gt_c2w[idx], sim)}
+            "align_sd": alignment_rotation_sd_deg(est_c2w[idx], gt_c2w[idx], sim),
+            "rel_rot_mean": float(relative_rotation_errors_deg(est_c2w[idx], gt_c2w[idx]).mean())}
 
 
 def main(argv=None) -> int:

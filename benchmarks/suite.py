@@ -170,11 +170,13 @@ def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads
         met = json.loads(m.read_text())
         row.update(frames=met.get("frames"), registered=met.get("registered", met.get("frames")),
                    rot_mean=met.get("rot_mean_deg"), rot_median=met.get("rot_median_deg"),
-                   trans_rel=met.get("trans_rel"), rot_max=met.get("rot_max_deg"), align_sd=met.get("align_rot_sd_deg"))
+                   trans_rel=met.get("trans_rel"), rot_max=met.get("rot_max_deg"), align_sd=met.get("align_rot_sd_deg"),
+                   rel_rot=met.get("rel_rot_mean_deg"))
         row["status"] = "ok" if row["exit"] == 0 else f"exit {row['exit']}"
         row["depth_err"] = depth_error(run_dir)
         if (row["registered"] or 0) < 3:  # a failed reconstruction has no error to report, only its failure
-            row.update(rot_mean_all=row["rot_mean"], rot_mean=None, rot_median=None, trans_rel=None, align_sd=None)
+            row.update(rot_mean_all=row["rot_mean"], rot_mean=None, rot_median=None, trans_rel=None, align_sd=None,
+                       rel_rot=None)
     else:
         tail = (log / f"{preset}_{c.name}.log").read_text().strip().splitlines()[-1:]
         row["status"] = f"failed (exit {row['exit']}): {tail[0][:120] if tail else ''}"
@@ -190,7 +192,7 @@ def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads
             e = errors(r["c2w"], scene.c2w)
             row.update(colmap_registered=r["registered"], colmap_rot_mean=e["rot_mean"],
                        colmap_rot_median=e["rot_median"], colmap_trans_rel=e["trans_rel"], colmap_s=r["seconds"],
-                       colmap_align_sd=e["align_sd"])
+                       colmap_align_sd=e["align_sd"], colmap_rel_rot=e["rel_rot_mean"])
             est = _estimated(run_dir)
             if est is not None and r["registered"] >= 3:
                 both = np.flatnonzero(np.isfinite(r["c2w"][:, 0, 0]))
@@ -229,7 +231,7 @@ def rescore(c: Case, row: dict, preset: str, out: Path, tag: str = "") -> dict:
     row["exit"] = int(too_few_registered(len(reg), len(scene), state["config"].get("n_init", cfg.n_init)))
     row["status"] = "ok" if row["exit"] == 0 else "exit 1"
     row.update(rot_mean=e_reg["rot_mean"], rot_median=e_reg["rot_median"], trans_rel=e_reg["trans_rel"],
-               align_sd=e_reg["align_sd"])
+               align_sd=e_reg["align_sd"], rel_rot=e_reg["rel_rot_mean"])
     return row
 
 
@@ -296,11 +298,17 @@ def table(rows: list) -> str:
         lines.append(f"\n**Failed (fewer than 3 frames registered): {', '.join(failed)}.**")
     loose = [r for r in ok if (r.get("align_sd") or 0) >= ALIGN_SD_NOTE]
     if loose:  # the camera centres leave the alignment's rotation loose: part of the error is the fit's
-        lines.append("\nThe centres fix the alignment's rotation only to ± " + ", ".join(
-            f"{r['align_sd']:.2f}° in {r['case']}" + (f" (COLMAP's ± {r['colmap_align_sd']:.2f}°)"
-                                                      if r.get("colmap_align_sd") is not None else "")
-            for r in loose) + " (one standard deviation, `alignment_rotation_sd_deg`): about that much of those "
-                             "rotation errors can be the fit's.")
+        def one(r):
+            col = f"; COLMAP's ± {r['colmap_align_sd']:.2f}°" if r.get("colmap_align_sd") is not None else ""
+            rel = f", every pair's relative rotation {r['rel_rot']:.2f}°" if r.get("rel_rot") is not None else ""
+            if r.get("colmap_rel_rot") is not None:
+                rel += f" (COLMAP's {r['colmap_rel_rot']:.2f}°)"
+            return f"{r['align_sd']:.2f}° in {r['case']} ({r['rot_mean']:.2f}° after it{rel}{col})"
+
+        lines.append("\nThe centres fix the alignment's rotation only to ± " + ", ".join(one(r) for r in loose)
+                     + " (one standard deviation, `alignment_rotation_sd_deg`): about that much of those rotation "
+                       "errors can be the fit's. Relative rotations need no alignment but carry two frames' errors "
+                       "(about √2 times one frame's where they are independent): compare them between methods.")
     if ok:
         rm = np.array([r["rot_mean"] for r in ok])
         worst = ok[int(rm.argmax())]

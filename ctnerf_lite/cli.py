@@ -177,11 +177,12 @@ def evaluate_poses(res, gt_c2w) -> dict:
 
     The headline errors are over the registered frames (as COLMAP's are over its registered images);
     ``rot_mean_all_deg`` includes the frames that failed the quality check; ``align_rot_sd_deg`` is how firmly
-    the centres fix the alignment's rotation (:func:`ctnerf_lite.ctnerf.alignment_rotation_sd_deg`).
+    the centres fix the alignment's rotation (:func:`ctnerf_lite.ctnerf.alignment_rotation_sd_deg`);
+    ``rel_rot_mean_deg`` needs no alignment (:func:`ctnerf_lite.ctnerf.relative_rotation_errors_deg`).
     """
     import numpy as np
 
-    from ctnerf_lite.ctnerf import align_sim3, alignment_rotation_sd_deg, pose_errors
+    from ctnerf_lite.ctnerf import align_sim3, alignment_rotation_sd_deg, pose_errors, relative_rotation_errors_deg
 
     reg = res.registered
     tr = [i for i in res.train if i in reg]
@@ -205,6 +206,8 @@ def evaluate_poses(res, gt_c2w) -> dict:
             "rot_mean_test_deg": float(err["rot_deg"][te].mean()) if len(te) else None,
             "rot_max_deg": float(err["rot_deg"][idx].max()),
             "align_rot_sd_deg": sd if np.isfinite(sd) else None,  # None: too few centres to tell
+            "rel_rot_mean_deg": float(relative_rotation_errors_deg(res.c2w[idx], gt_c2w[idx]).mean())
+            if len(idx) >= 2 else None,  # every pair of those frames, no alignment
             "rot_deg": [round(float(v), 4) if np.isfinite(v) else None for v in err["rot_deg"]],
             "trans": [round(float(v), 5) if np.isfinite(v) else None for v in err["trans"]]}
 
@@ -338,8 +341,9 @@ def cmd_run(a) -> int:
     if scene.c2w is not None and (metrics["align_rot_sd_deg"] or 0) > max(0.5 * metrics["rot_mean_deg"], 0.1):
         print(f"warning: the registered frames' centres fix the Sim(3) alignment's rotation only to +- "
               f"{metrics['align_rot_sd_deg']:.2f} deg (they lie close to a line or span little of the path): the "
-              f"rotation errors above say as much about that fit as about the poses; `ctnerf-lite eval --align "
-              f"sim3-rot` also aligns the orientations", file=sys.stderr)
+              f"rotation errors above say as much about that fit as about the poses (every pair's relative "
+              f"rotation, which needs no alignment: {metrics['rel_rot_mean_deg']:.2f} deg on average; `ctnerf-lite "
+              f"eval --align sim3-rot` also aligns the orientations)", file=sys.stderr)
     if report["unregistered"]:
         names = ", ".join(f"{u['name']} ({u['reason']})" for u in report["unregistered"][:5])
         more = f" and {len(report['unregistered']) - 5} more" if len(report["unregistered"]) > 5 else ""

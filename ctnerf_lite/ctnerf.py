@@ -215,6 +215,15 @@ def alignment_rotation_sd_deg(est_c2w, gt_c2w, sim: Sim3) -> float:
     return float(np.degrees(np.sqrt(sigma2 / lam))) if lam > 0 else float("inf")
 
 
+def relative_rotation_errors_deg(est_c2w, gt_c2w) -> np.ndarray:
+    """Alignment-free rotation errors: for every pair i < j, the angle between the estimated relative rotation
+    R_i^T R_j and the true one.  No Sim(3) is fitted, so a loose alignment (:func:`alignment_rotation_sd_deg`)
+    cannot enter.  est_c2w, gt_c2w [N,4,4] -> [N(N-1)/2] degrees (empty below 2 frames)."""
+    E, G = _np64(est_c2w)[:, :3, :3], _np64(gt_c2w)[:, :3, :3]
+    i, j = np.triu_indices(len(E), 1)
+    return rotation_error_deg(np.swapaxes(E[i], -1, -2) @ E[j], np.swapaxes(G[i], -1, -2) @ G[j])
+
+
 def exact_rotations(c2w: np.ndarray) -> np.ndarray:
     """c2w [N,4,4] float64 with each rotation replaced by its nearest rotation (SVD): float32 composition leaves
     ~1e-7 of non-orthogonality, which written files would carry (exports then round-trip only to 1e-7)."""

@@ -36,6 +36,7 @@ from .ctnerf import (
     make_optimiser,
     pose_errors,
     psnr,
+    relative_rotation_errors_deg,
     render_image,
     ssim,
 )
@@ -99,6 +100,7 @@ def pose_report(est_c2w: np.ndarray, gt_c2w: np.ndarray, names: list, align: str
             "rot_err_deg_mean": float(e["rot_deg"].mean()), "rot_err_deg_median": float(np.median(e["rot_deg"])),
             "trans_err_mean": float(e["trans"].mean()), "trans_err_rel_mean": float(e["trans"].mean() / extent),
             "trans_err_w2c_mean": float(e["trans_w2c_mean"]), "extent": extent, "align_rot_sd_deg": sd,
+            "rel_rot_err_deg_mean": float(relative_rotation_errors_deg(est_c2w[ok], gt_c2w[ok]).mean()),
             "per_frame": per, "sim3": sim}
 
 

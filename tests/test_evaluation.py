@@ -43,6 +43,7 @@ def test_known_sim3_is_recovered_exactly(gt):
             assert abs(r["sim3"].s * sim.s - 1) <= 1e-9  # the fitted scale is the inverse of the one applied
             # exact centres fix the alignment's rotation exactly; sim3-rot fits orientations, no such figure
             assert (r["align_rot_sd_deg"] <= 1e-6) if align == "sim3" else r["align_rot_sd_deg"] is None
+            assert r["rel_rot_err_deg_mean"] <= 1e-6  # relative rotations need no alignment at all
 
 
 def test_added_rotation_noise_is_reported_per_frame(gt):

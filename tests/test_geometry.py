@@ -13,6 +13,7 @@ from ctnerf_lite.ctnerf import (
     pixel_rays,
     pose_errors,
     project,
+    relative_rotation_errors_deg,
     se3_exp,
     skew,
     so3_exp,
@@ -197,6 +198,25 @@ def test_alignment_rotation_sd_is_zero_on_exact_and_infinite_on_too_few_centres(
     est[:, :3, 3] = (gt[:, :3, 3] - t) @ R / s
     assert alignment_rotation_sd_deg(est, gt, align_sim3(est, gt)) < 1e-6
     assert alignment_rotation_sd_deg(est[:2], gt[:2], align_sim3(est[:2], gt[:2])) == float("inf")
+
+
+@pytest.mark.parametrize("n", [2, 5, 12])
+def test_relative_rotation_errors_need_no_alignment(n):
+    """Any Sim(3) of the estimate leaves every pair's relative rotation error at 0; one frame turned by a known
+    angle gives exactly that angle on its n - 1 pairs and 0 on the rest."""
+    gt = _trajectory(n, seed=4)
+    s, R, t = _random_sim3(5)
+    est = gt.copy()
+    est[:, :3, :3] = R @ gt[:, :3, :3]
+    est[:, :3, 3] = s * gt[:, :3, 3] @ R.T + t
+    e = relative_rotation_errors_deg(est, gt)
+    assert e.shape == (n * (n - 1) // 2,) and e.max() < 1e-6
+    est[1, :3, :3] = est[1, :3, :3] @ so3_exp(torch.tensor([0.3, -0.2, 0.5])).numpy()
+    angle = np.degrees(np.linalg.norm([0.3, -0.2, 0.5]))
+    i, j = np.triu_indices(n, 1)
+    e = relative_rotation_errors_deg(est, gt)
+    on = (i == 1) | (j == 1)
+    assert np.abs(e[on] - angle).max() < 1e-6 and (e[~on].max() < 1e-6 if (~on).any() else True)
 
 
 def test_align_sim3_rejects_degenerate_input():

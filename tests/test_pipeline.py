@@ -437,6 +437,7 @@ def test_cli_run_contract(tmp_path, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frames"] == 9 and len(metrics["rot_deg"]) == 9
     assert metrics["align_rot_sd_deg"] >= 0  # how firmly the centres fix the alignment (test_geometry checks it)
+    assert 0 <= metrics["rel_rot_mean_deg"] < 180
     # the written poses open as a scene (images resolved next to the data)
     (out / "images").symlink_to(data / "images")
     est = load_scene(out)

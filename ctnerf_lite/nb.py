@@ -24,7 +24,8 @@ def setup(seed: int = 0, threads: int = 2) -> tuple[str, bool]:
 
     preset = default_preset()
     smoke = preset == "smoke"
-    torch.set_num_threads(max(1, min(threads, os.cpu_count() or 1)))
+    cap = int(os.environ.get("OMP_NUM_THREADS") or 0) or os.cpu_count() or 1  # the test command sets it per worker
+    torch.set_num_threads(max(1, min(threads, cap)))
     torch.manual_seed(seed)
     np.random.seed(seed)
     matplotlib.rcParams.update({"figure.dpi": 90, "axes.grid": False, "image.interpolation": "nearest",

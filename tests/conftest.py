@@ -8,7 +8,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("CTNERF_SHARED_DATA", ROOT.parent / "shared" / "data"))
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# two threads, or fewer where the test command runs workers side by side (it sets OMP_NUM_THREADS per worker)
+torch.set_num_threads(max(1, min(2, int(os.environ.get("OMP_NUM_THREADS") or 0) or os.cpu_count() or 1)))
 
 
 def shared(name: str) -> Path:

@@ -91,3 +91,22 @@ def test_nb_setup_picks_the_preset_and_says_so(monkeypatch, capsys, tmp_path):
     monkeypatch.setenv("CTNERF_NB_OUT", str(tmp_path / "keep"))
     d1, d2 = nb.work_dir("x"), nb.work_dir("x")
     assert d1 != d2 and d1.parent == tmp_path / "keep" and d1.is_dir() and not any(d1.iterdir())
+
+
+def test_nb_setup_threads_respect_omp_num_threads(monkeypatch, capsys):
+    """The test command runs notebooks in parallel workers and shares the cores out through OMP_NUM_THREADS."""
+    import torch
+
+    from ctnerf_lite import nb
+
+    before = torch.get_num_threads()
+    try:
+        monkeypatch.setenv("OMP_NUM_THREADS", "1")
+        nb.setup(threads=2)
+        assert torch.get_num_threads() == 1
+        monkeypatch.delenv("OMP_NUM_THREADS")
+        nb.setup(threads=2)
+        assert torch.get_num_threads() == min(2, os.cpu_count() or 1)
+    finally:
+        torch.set_num_threads(before)
+        capsys.readouterr()

@@ -16,6 +16,12 @@ from pathlib import Path
 from .config import default_preset
 
 
+def thread_cap() -> int:
+    """Most torch threads to use: OMP_NUM_THREADS where set (the test command sets it per worker), else the cores."""
+    first = os.environ.get("OMP_NUM_THREADS", "").split(",")[0].strip()  # OpenMP allows a nested list: "4,2"
+    return int(first) if first.isdigit() and int(first) > 0 else os.cpu_count() or 1
+
+
 def setup(seed: int = 0, threads: int = 2) -> tuple[str, bool]:
     """Preset, threads, seeds and figure defaults for a notebook -> (preset name, smoke?)."""
     import matplotlib
@@ -24,8 +30,7 @@ def setup(seed: int = 0, threads: int = 2) -> tuple[str, bool]:
 
     preset = default_preset()
     smoke = preset == "smoke"
-    cap = int(os.environ.get("OMP_NUM_THREADS") or 0) or os.cpu_count() or 1  # the test command sets it per worker
-    torch.set_num_threads(max(1, min(threads, cap)))
+    torch.set_num_threads(max(1, min(threads, thread_cap())))
     torch.manual_seed(seed)
     np.random.seed(seed)
     matplotlib.rcParams.update({"figure.dpi": 90, "axes.grid": False, "image.interpolation": "nearest",

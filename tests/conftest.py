@@ -5,11 +5,13 @@ import numpy as np
 import pytest
 import torch
 
+from ctnerf_lite.nb import thread_cap
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("CTNERF_SHARED_DATA", ROOT.parent / "shared" / "data"))
 
 # two threads, or fewer where the test command runs workers side by side (it sets OMP_NUM_THREADS per worker)
-torch.set_num_threads(max(1, min(2, int(os.environ.get("OMP_NUM_THREADS") or 0) or os.cpu_count() or 1)))
+torch.set_num_threads(min(2, thread_cap()))
 
 
 def shared(name: str) -> Path:

@@ -104,6 +104,13 @@ def test_nb_setup_threads_respect_omp_num_threads(monkeypatch, capsys):
         monkeypatch.setenv("OMP_NUM_THREADS", "1")
         nb.setup(threads=2)
         assert torch.get_num_threads() == 1
+        monkeypatch.setenv("OMP_NUM_THREADS", "1,2")  # OpenMP's nested form: the outer level counts
+        nb.setup(threads=2)
+        assert torch.get_num_threads() == 1
+        for unset in ("", "abc", "0"):
+            monkeypatch.setenv("OMP_NUM_THREADS", unset)
+            nb.setup(threads=2)
+            assert torch.get_num_threads() == min(2, os.cpu_count() or 1)
         monkeypatch.delenv("OMP_NUM_THREADS")
         nb.setup(threads=2)
         assert torch.get_num_threads() == min(2, os.cpu_count() or 1)

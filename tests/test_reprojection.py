@@ -319,7 +319,7 @@ def test_sparse_ba_recovers_known_poses_and_points_from_noisy_starts():
         loss.backward()
         return loss
 
-    before = float(sparse_ba_loss(pts, T, obs, start[f], Ks))
+    before = float(sparse_ba_loss(pts, T, obs, start[f], Ks).detach())
     for _ in range(3):
         opt.step(closure)
     loss = closure()
@@ -329,7 +329,7 @@ def test_sparse_ba_recovers_known_poses_and_points_from_noisy_starts():
     rot = rotation_error_deg(P[:, :3, :3], gt[:, :3, :3])
     s = (P[1:, :3, 3] * gt[1:, :3, 3]).sum() / (P[1:, :3, 3] ** 2).sum()
     assert rotation_error_deg(start.numpy()[:, :3, :3], gt[:, :3, :3]).max() > 0.5  # the start is off
-    assert float(loss) < 1e-7 * before
+    assert float(loss.detach()) < 1e-7 * before
     assert rot.max() < 1e-3  # measured 8e-5 deg
     assert np.abs(s * P[:, :3, 3] - gt[:, :3, 3]).max() < 2e-5  # measured 4e-6
 

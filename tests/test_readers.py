@@ -3,6 +3,7 @@ PNGs with a unit scale, and the SceneError branches (each names the file and the
 
 The references are independent of the package: distortion by the Brown-Conrady formula written out here, COLMAP
 text models written by hand in COLMAP's documented layout, K from the Blender field-of-view formula."""
+import contextlib
 import json
 import math
 
@@ -269,12 +270,15 @@ ERRORS = {  # case -> words the message must contain
     "no such path": "no such file or folder", "unknown file": "not a scene folder or a known file",
     "unknown layout": "no known scene layout",
 }
+SKIP_WARNED = ("no listed image exists", "colmap no image exists")
 
 
 @pytest.mark.parametrize("name", list(ERRORS))
 def test_scene_errors_name_the_file_and_the_problem(tmp_path, name):
     path, names = _case(name, tmp_path / "s")
-    with pytest.raises(SceneError) as e:
+    # where frames are listed but their files are missing, each skip is warned about before the error
+    skips = pytest.warns(UserWarning, match="skipped") if name in SKIP_WARNED else contextlib.nullcontext()
+    with skips, pytest.raises(SceneError) as e:
         load_scene(path)
     msg = str(e.value)
     assert ERRORS[name] in msg and names in msg, msg

@@ -107,7 +107,7 @@ class Config:
     """Observations reprojecting worse than this (px) are dropped when a track is triangulated."""
     track_min_angle_deg: float = 1.0
     """Tracks whose rays span less than this angle are not triangulated (no depth from them)."""
-    polish_iters: int = 30
+    polish_iters: int = 100
     """Beyond the paper: Levenberg-Marquardt iterations per round of a final classical sparse BA after post
     optimisation (the tracks re-triangulated, poses and points solved with the points eliminated by the Schur
     complement; over the frames that pass the registration checks; 0 = off, the paper)."""

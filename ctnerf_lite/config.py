@@ -117,6 +117,12 @@ class Config:
     many (1 = a single solve)."""
     polish_tol_deg: float = 0.01
     """... stopping after the first round in which no pose turned by more than this (deg)."""
+    polish_still_deg: float = 0.0
+    """Each round's solve stops once polish_still_steps accepted iterations in a row (each at the first damping
+    tried) moved no pose by more than this (deg: its turn, or its centre's shift over the points' median depth);
+    0 = only on the cost's relative gain (< 1e-7) or polish_iters."""
+    polish_still_steps: int = 3
+    """How many such still iterations in a row stop a round's solve."""
     polish_max_sampson_px: float = 2.0
     """Frames that enter that final BA: 0 = those that pass the registration checks before it; above 0, every
     posed frame whose matches' median epipolar error is below this (px) and that is connected to the main part
@@ -317,7 +323,8 @@ RANGES = {
     "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
     "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "ds_angle_deg": (1e-6, 180),
     "track_max_px": (1e-3, INF), "polish_iters": (0, 1 << 20), "polish_field_iters": (0, 1 << 30),
-    "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_max_sampson_px": (0, INF),
+    "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_still_deg": (0, INF),
+    "polish_still_steps": (1, 1 << 20), "polish_max_sampson_px": (0, INF),
     "polish_huber_sigma": (1e-3, INF), "polish_inlier_sigma": (1e-3, INF),
     "reregister_min_inliers": (4, 1 << 30), "reregister_passes": (1, 1 << 10),
     "reregister_iters": (1, 1 << 20), "reregister_rounds": (1, 1 << 10),

@@ -974,7 +974,7 @@ def projection_jacobians(X: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor):
 
 
 def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch.Tensor, Ks: torch.Tensor,
-                  fixed: int, iters: int = 100, delta: float = 1.0):
+                  fixed: int, iters: int = 100, delta: float = 1.0, still_deg: float = 0.0, still_steps: int = 3):
     """Classical sparse bundle adjustment, run to convergence: Levenberg-Marquardt on the Huber cost of the
     reprojection errors of observations ``obs`` [O] bool (of ``tracks``), over the poses of the frames they see
     (but ``fixed``, the gauge) and their tracks' points X [n,3], with the points eliminated by the Schur complement
@@ -982,6 +982,10 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
 
     Adam on a sampled loss (``sparse_ba_loss``) gets near such a minimum; on the development suite it stopped
     0.1-1.2 deg short of it, which this closes.  The scale stays free (a null direction the damping leaves alone).
+    It stops when no damping lowers the cost, when the cost's relative gain is below 1e-7, after ``iters`` steps,
+    or (``still_deg`` > 0) after ``still_steps`` accepted steps in a row, each taken at the first damping tried,
+    that moved no pose by more than ``still_deg`` degrees (its turn, or its centre's shift over the points'
+    median depth): the Huber cost keeps gaining a little long after the poses stopped moving.
     float64 throughout.  c2w [N,4,4], Ks [N,3,3] -> (c2w [N,4,4] with the observing frames moved, X [n,3], info).
     """
     t0 = time.perf_counter()
@@ -1012,7 +1016,8 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
 
     r, front, Jp, Jx = residuals(c2w, X)
     cost0 = c0 = cost(r)
-    med0, lam, steps = float(r.norm(dim=-1).median()), 1e-3, 0
+    med0, lam, steps, still, why = float(r.norm(dim=-1).median()), 1e-3, 0, 0, "iterations"
+    depth = float((X[t] - c2w[f, :3, 3]).norm(dim=-1).median())  # the points' median distance, for centre shifts
     for _ in range(iters):
         n = r.norm(dim=-1)
         w = torch.where(n < delta, torch.ones_like(n), delta / n) * front  # IRLS weights of the Huber cost [O]
@@ -1022,7 +1027,7 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
         H_pp = torch.zeros(nF, 6, 6, dtype=X.dtype).index_add_(0, c[var], (Jpw.transpose(1, 2) @ Jp)[var])
         H_xx = torch.zeros(len(X), 3, 3, dtype=X.dtype).index_add_(0, t, Jxw.transpose(1, 2) @ Jx)
         H_px = Jpw.transpose(1, 2) @ Jx  # [O,6,3] the block (pose of o's frame, o's point)
-        for _ in range(12):  # damping: raise lambda until a step lowers the cost
+        for tried in range(12):  # damping: raise lambda until a step lowers the cost
             Dp = torch.diag_embed(H_pp.diagonal(dim1=1, dim2=2) * lam + 1e-9)
             Hxi = torch.linalg.inv(H_xx + torch.diag_embed(H_xx.diagonal(dim1=1, dim2=2) * lam + 1e-9))  # [n,3,3]
             Y = H_px @ Hxi[t]  # [O,6,3]
@@ -1040,18 +1045,24 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
             r_new, front_new, Jp_new, Jx_new = residuals(c2w_new, X + dx)
             c_new = cost(r_new)
             if c_new < c0:
+                first = tried == 0  # taken at the damping the last step left
                 break
             lam *= 4
         if c_new >= c0:
+            why = "no descent"
             break  # no damping finds a lower cost: converged
+        shift = (c2w_new[frames, :3, 3] - c2w[frames, :3, 3]).norm(dim=-1) / max(depth, 1e-12)  # [F] rad
+        moved = float(torch.rad2deg(torch.maximum(dp[:, 3:].norm(dim=-1), shift)).max())  # this step's largest
+        still = still + 1 if first and moved <= still_deg else 0
         gain, c2w, X, r, front, Jp, Jx, c0 = c0 - c_new, c2w_new, X + dx, r_new, front_new, Jp_new, Jx_new, c_new
         lam, steps = max(lam / 3, 1e-7), steps + 1
-        if gain < 1e-7 * c0:
+        if gain < 1e-7 * c0 or (still_deg > 0 and still >= still_steps):
+            why = "gain" if gain < 1e-7 * c0 else "still"
             break
     med = float(r.norm(dim=-1).median())
     info = {"obs": int(len(t)), "tracks": int(len(torch.unique(t))), "frames": nF + 1, "steps": steps,
             "cost": [round(cost0, 3), round(c0, 3)], "median_px": [round(med0, 4), round(med, 4)],
-            "seconds": round(time.perf_counter() - t0, 2)}
+            "seconds": round(time.perf_counter() - t0, 2), "stopped": why}
     return c2w, X, info
 
 
@@ -2464,7 +2475,8 @@ class Optimiser:
                 X, valid, inl = triangulate_tracks(T, P, self.Ks, frames, max_px, cfg.track_min_angle_deg,
                                                    return_inliers=True)
                 c2w, _, info = bundle_adjust(T, valid[T.track] & inl, X, P, self.Ks, fixed, iters or cfg.polish_iters,
-                                             max(cfg.polish_huber_sigma * sigma, 0.1))
+                                             max(cfg.polish_huber_sigma * sigma, 0.1), cfg.polish_still_deg,
+                                             cfg.polish_still_steps)
                 turn = rotation_error_deg(c2w[frames, :3, :3].numpy(), P[frames, :3, :3].double().numpy())
                 done.append({**info, "sigma_px": round(sigma, 4), "turn": float(turn.max())})
                 P = c2w.float()

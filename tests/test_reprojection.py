@@ -468,3 +468,22 @@ def test_multiview_check_catches_what_pairwise_epipolar_cannot(case):
     off = get_config("smoke", mv_check=False)
     assert all(r["registered"] for r in multiview_check(
         frame_quality(est.float(), Ks.float(), pairs, list(pairs), list(range(8)), 0.5, 50), est, Ks, pairs, off))
+
+
+def test_bundle_adjust_stops_once_the_poses_stand_still_at_the_same_minimum():
+    """With a Huber threshold far below the noise (an L1-like cost) the relative-gain rule lets the solve run on
+    while the poses barely move; the still rule stops it earlier, as near the same minimum as its tolerance says."""
+    from ctnerf_lite.ctnerf import Tracks, bundle_adjust, rotation_error_deg
+
+    K, X, c2w, f, t, uv = _scene(n_cams=6, n_pts=300, seed=5)
+    rng = np.random.default_rng(6)
+    T = Tracks(f, (uv + torch.tensor(rng.normal(0, 0.3, uv.shape))).float(), t, len(X))
+    start = compose_update(c2w, torch.tensor(rng.normal(0, 0.03, (6, 6))))  # ~4 deg off
+    start[0] = c2w[0]
+    pts, obs = X + torch.tensor(rng.normal(0, 0.05, X.shape)), torch.ones(len(f), dtype=torch.bool)
+    full, _, a = bundle_adjust(T, obs, pts, start, K.expand(6, 3, 3), fixed=0, delta=0.02)
+    early, _, b = bundle_adjust(T, obs, pts, start, K.expand(6, 3, 3), fixed=0, delta=0.02, still_deg=1e-4)
+    assert a["stopped"] == "gain" and b["stopped"] == "still" and b["steps"] < a["steps"]  # measured 54, 45
+    moved = rotation_error_deg(start.numpy()[:, :3, :3], full.numpy()[:, :3, :3]).max()
+    left = rotation_error_deg(early.numpy()[:, :3, :3], full.numpy()[:, :3, :3]).max()
+    assert moved > 1.0 and left < 2e-3  # measured 4.4 deg solved, 8e-4 deg short of the full solve

@@ -117,10 +117,10 @@ class Config:
     many (1 = a single solve)."""
     polish_tol_deg: float = 0.01
     """... stopping after the first round in which no pose turned by more than this (deg)."""
-    polish_still_deg: float = 0.0
+    polish_still_deg: float = 1e-4
     """Each round's solve stops once polish_still_steps accepted iterations in a row (each at the first damping
     tried) moved no pose by more than this (deg: its turn, or its centre's shift over the points' median depth);
-    0 = only on the cost's relative gain (< 1e-7) or polish_iters."""
+    0 = only on the cost's relative gain (< 1e-7) or polish_iters (the final BA over the suite 421 s -> 75 s)."""
     polish_still_steps: int = 3
     """How many such still iterations in a row stop a round's solve."""
     polish_max_sampson_px: float = 2.0

@@ -997,7 +997,8 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
     c, var, nF = col[f], col[f] >= 0, len(frames)  # each observation's pose block (-1: the gauge frame)
     if nF == 0:  # nothing but the gauge frame observed: nothing to solve
         return c2w, X, {"obs": int(len(t)), "tracks": int(len(torch.unique(t))), "frames": int(len(t) > 0),
-                        "steps": 0, "cost": [0.0, 0.0], "median_px": [0.0, 0.0], "seconds": 0.0}
+                        "steps": 0, "cost": [0.0, 0.0], "median_px": [0.0, 0.0], "seconds": 0.0,
+                        "stopped": "nothing to solve"}
     # pairs of observations of one track (including each with itself): where the Schur complement couples poses
     order = torch.argsort(t, stable=True)
     a, b = _same_track_pairs(t[order])

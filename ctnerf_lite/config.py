@@ -55,6 +55,14 @@ class Config:
     so a background beyond the box gets a depth; False: no density outside the box."""
     bounds: str = "auto"
     """'fixed' (near, far, box_radius as set) or 'auto' (a tight box when the first frames see a compact object)."""
+    object_max_outside: float = 0.1
+    """With bounds='auto': once more than this share of the tracks' triangulated points lies outside the object box
+    that init chose, the box is taken for a mistake (a room's wall seen face-on has an object's narrow depth range)
+    and the configured scene bounds replace it, the field's planes resampled into them (1 = keep the box)."""
+    scene_max_outside: float = 1.0
+    """With bounds='auto' and scene bounds: once more than this share of the tracks' triangulated points lies outside
+    the scene box (a far wall, a sky), contraction is switched on and far moves out to hold them, the field's planes
+    resampled into the inner part (1 = never)."""
     batch_rays: int = 512
     """Photometric rays per iteration."""
     white_bg: bool = False
@@ -317,7 +325,9 @@ RANGES = {
     "mlp_depth": (1, 64), "mlp_width": (1, 4096), "mlp_skip": (0, 64), "pe_pos": (0, 32), "pe_dir": (0, 32),
     "plane_res": (2, 4096), "plane_channels": (1, 256), "decoder_width": (1, 4096), "tv_weight": (0, INF),
     "dist_weight": (0, INF), "n_samples": (2, 4096), "near": (1e-6, INF), "far": (1e-6, INF),
-    "box_radius": (1e-6, INF), "batch_rays": (1, 1 << 20), "n_m": (1, 1 << 24), "t_m": (0, 1),
+    "box_radius": (1e-6, INF), "object_max_outside": (0, 1),
+    "scene_max_outside": (0, 1), "batch_rays": (1, 1 << 20), "n_m": (1, 1 << 24),
+    "t_m": (0, 1),
     "n_s_total": (1, 1 << 20), "reproj_weight": (0, INF), "reproj_cap": (0, INF), "epipolar_weight": (0, INF),
 "rot_weight": (0, INF), "rot_huber_deg": (1e-6, 180),
     "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),

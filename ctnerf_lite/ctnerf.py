@@ -343,7 +343,7 @@ class TriPlaneField(nn.Module):
     def __init__(self, res=(16, 32, 64, 128), channels: int = 4, width: int = 64, pe_dir: int = 0,
                  init_scale: float = 0.1, density_bias: float = -1.0):
         super().__init__()
-        self.res, self.pe_dir, self.density_bias = tuple(res), pe_dir, density_bias
+        self.res, self.pe_dir, self.density_bias, self.init_scale = tuple(res), pe_dir, density_bias, init_scale
         self.planes = nn.ParameterList([nn.Parameter(init_scale * (2 * torch.rand(3, channels, r, r) - 1))
                                         for r in self.res])
         n_in = 3 * channels * len(self.res)
@@ -375,6 +375,27 @@ class TriPlaneField(nn.Module):
             h = torch.cat([h, positional_encoding(d.reshape(-1, 3), self.pe_dir)], -1)
         rgb = torch.sigmoid(self.rgb(h))
         return rgb.reshape(*shape, 3), sigma.reshape(shape)
+
+    @torch.no_grad()
+    def rebox(self, scale: torch.Tensor, shift: torch.Tensor, generator=None):
+        """Move the field into a new box without losing what it learnt: a point at new normalised coordinates y
+        was at y * scale + shift in the old ones (scale, shift [3], per axis).  Each plane is resampled there
+        (bilinear); texels that fall outside the old box get fresh initial features (the old field had no
+        density there, so nothing is lost)."""
+        axes = ((0, 1), (0, 2), (1, 2))  # the planes' (width, height) axes, as in features()
+        for plane in self.planes:
+            r = plane.shape[-1]
+            t = (torch.arange(r, dtype=plane.dtype) + 0.5) / r * 2 - 1  # texel centres [r] (align_corners=False)
+            grids, outside = [], []
+            for a, b in axes:
+                u, v = t * scale[a] + shift[a], t * scale[b] + shift[b]  # old coordinates along each axis [r]
+                vv, uu = torch.meshgrid(v, u, indexing="ij")  # [r, r]: rows along the height axis
+                grids.append(torch.stack([uu, vv], -1))
+                outside.append((uu.abs() > 1) | (vv.abs() > 1))
+            new = F.grid_sample(plane.data, torch.stack(grids), mode="bilinear", padding_mode="border",
+                                align_corners=False)  # [3, C, r, r]
+            fresh = self.init_scale * (2 * torch.rand(plane.shape, generator=generator) - 1).to(plane)
+            plane.data.copy_(torch.where(torch.stack(outside)[:, None], fresh, new))
 
     def tv_loss(self) -> torch.Tensor:
         """Total variation of the planes (mean squared difference of neighbours), summed over levels."""
@@ -1599,6 +1620,7 @@ class Optimiser:
         self.points: nn.Parameter | None = None  # [tracks.n, 3] their 3D points, optimised with the poses
         self.points_opt = None
         self.point_angle: torch.Tensor | None = None  # [tracks.n] their triangulation angles (deg)
+        self.bounds_note: str | None = None  # a change of the bounds, for the next log entry (check_bounds)
         self._drawn_from = None  # the edge set whose matches are concatenated for drawing (see draw)
         self.active: list = []  # training frames registered so far, in the order they joined
         self.deferred: dict = {}  # frame -> why it failed its check (retried later; unregistered if it never passes)
@@ -1872,6 +1894,48 @@ class Optimiser:
         self.point_angle = angle[valid].to(self.dev)  # [tracks.n] triangulation angle (deg), for DS weights
         self.points_opt = torch.optim.Adam([self.points], self.cfg.lr_points)
 
+    def check_bounds(self, i: int):
+        """Beyond the paper: the bounds init chose (bounds='auto') are a guess from the first frames, checked
+        against the tracks' points after frame i joined.  An object box: a room's wall seen face-on has an
+        object's narrow depth range too; once more than cfg.object_max_outside of the points lie outside the box,
+        the configured scene bounds (log spacing) replace it.  Scene bounds: once more than cfg.scene_max_outside
+        lie outside the box (a far wall, a sky), contraction is switched on and far moves out to hold them.  The
+        tri-plane field is resampled into the new box so that nothing it learnt is lost (the MLP field takes any
+        coordinate: its box mapping stays, uncontracted, and only near / far and spacing change)."""
+        cfg = self.cfg
+        if self.points is None or len(self.points) < 50 or self.box.contract:
+            return
+        y = self.box.normalise(self.points.detach())  # [n, 3]
+        share = float((y.abs() > 1).any(-1).float().mean())
+        was = self.init_info.get("bounds", "fixed")
+        if was.startswith("object") and share > cfg.object_max_outside:
+            center, radius, contract = torch.tensor([0.0, 0.0, 1.0]), cfg.box_radius, False  # see SceneBox
+            near, far, spacing, why = cfg.near, cfg.far, self.spacing(False), "object box"
+        elif not was.startswith(("object", "contracted", "extended")) and share > cfg.scene_max_outside:
+            center, radius, contract = self.box.center, self.box.radius, True
+            T = self.tracks
+            _, z = project(self.points[T.track].detach(), self.poses(T.frame).detach(), self.Ks[T.frame])
+            near, far, spacing, why = self.near, max(self.far, 1.2 * float(z.quantile(0.98))), self.box.spacing, \
+                "scene box"
+        else:
+            return
+        old = self.box
+        new = SceneBox(torch.as_tensor(center, dtype=torch.float32), radius, contract, spacing=spacing)
+        if isinstance(self.field, TriPlaneField):  # new plane coordinates -> old ones, per axis
+            c_old = torch.as_tensor(old.center, dtype=torch.float32)
+            scale = radius / old.radius / (new.inner if contract else 1.0)
+            self.field.rebox(torch.full((3,), scale), (new.center - c_old) / old.radius, self.gen)
+            for p in self.field.planes:
+                self.field_opt.state.pop(p, None)  # Adam's moments belonged to the old texels
+        else:  # the MLP has no box to leave (it is not masked outside it): only near / far and spacing change
+            new = SceneBox(old.center, old.radius, False, spacing=spacing)
+        self.box, self.near, self.far = new, near, far
+        kind = "contracted" if new.contract else "extended" if contract else "scene"
+        self.init_info["bounds"] = (f"{kind} from frame {i} ({share:.0%} of {len(y)} track points outside the "
+                                    f"{why} of radius {old.radius:.2f}): box radius {new.radius:.2f}, near "
+                                    f"{near:.2f}, far {far:.2f}")
+        self.bounds_note = self.init_info["bounds"]
+
     # ------------------------------------------------------------------ one stage, given as data
     gauge_frame = 0  # the frame whose pose never moves (fixes the world frame); BARF has none
 
@@ -1935,6 +1999,8 @@ class Optimiser:
             entry["init"] = self.init_info[s.frame]
         if self.tracks is not None:
             entry["tracks"] = self.tracks.n
+        if self.bounds_note:  # the bounds changed before this stage (check_bounds)
+            entry["bounds"], self.bounds_note = self.bounds_note, None
         if s.name == "init":
             entry["bounds"] = self.init_info.get("bounds", f"fixed: box radius {self.box.radius:.2f}, "
                                                            f"near {self.near:.2f}, far {self.far:.2f}")
@@ -2152,6 +2218,8 @@ class Optimiser:
         rec = self.register(i)
         if rec["registered"]:
             self.update_tracks(self.active)  # frame i's new tracks join once its pose is tracked
+            if cfg.bounds == "auto":
+                self.check_bounds(i)
             if cfg.use_window:
                 self.window_ba(i)
             if cfg.use_global:
@@ -2532,6 +2600,7 @@ class Optimiser:
                 "done_frames": self.done_frames, "log": self.log, "stage_count": self.stage_count,
                 "finished": self.finished, "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
                 "bounds": (self.box.center, self.box.radius, self.near, self.far), "box_spacing": self.box.spacing,
+                "box_contract": self.box.contract,
                 "init_info": self.init_info,
                 "config": self.cfg.to_dict()}
 
@@ -2550,8 +2619,8 @@ class Optimiser:
         self.init_info = dict(s.get("init_info", {}))
         if "bounds" in s:  # (checkpoints before auto bounds keep the configured ones)
             c, r, self.near, self.far = s["bounds"]
-            spacing = s.get("box_spacing", self.spacing("object" in self.init_info.get("bounds", "")))
-            self.box = SceneBox(c, r, self.cfg.contract, spacing=spacing)
+            spacing = s.get("box_spacing", self.spacing(self.init_info.get("bounds", "").startswith("object")))
+            self.box = SceneBox(c, r, s.get("box_contract", self.cfg.contract), spacing=spacing)
         self.deferred, self.since_retry = dict(s.get("deferred", {})), s.get("since_retry", 0)
         self.gen.set_state(s["gen"])
         torch.set_rng_state(s["torch_rng"])

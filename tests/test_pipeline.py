@@ -8,6 +8,7 @@ import torch
 
 from ctnerf_lite.config import get_config
 from ctnerf_lite.ctnerf import (
+    SceneBox,
     centre_given_rotation,
     compose_update,
     essential_init,
@@ -541,6 +542,77 @@ def test_auto_spacing_is_log_for_scene_bounds_and_inverse_for_an_object_box():
                                       ("inverse", False, "inverse")]:
         fake = SimpleNamespace(cfg=get_config("smoke", spacing=spacing))
         assert Optimiser.spacing(fake, object_box) == want
+
+
+def test_object_box_gives_way_to_scene_bounds_once_the_tracks_leave_it():
+    """check_bounds: an object box from init stays while at most object_max_outside of the tracks' points lie
+    outside it; beyond that the configured scene bounds replace it (log spacing, the configured near / far), the
+    field renders the same colour and density where the old box was, the log's next entry says so, and a box
+    already replaced (or fixed bounds) is never touched again."""
+    from ctnerf_lite.ctnerf import Optimiser
+
+    cfg = get_config("smoke", plane_res=(32, 64), object_max_outside=0.1)
+    opt = Optimiser(np.zeros((4, 24, 32, 3), np.float32), np.eye(3), cfg, matcher=None)
+    c_old, r_old = torch.tensor([0.1, -0.05, 1.1]), 0.5
+    opt.box = SceneBox(c_old, r_old, False, spacing="inverse")
+    opt.near, opt.far = 0.4, 2.0
+    opt.init_info["bounds"] = "object: box radius 0.50 at [0.1, -0.05, 1.1], near 0.40, far 2.00"
+    g = torch.Generator().manual_seed(0)
+    inside = c_old + (torch.rand(90, 3, generator=g) * 2 - 1) * 0.4  # [90, 3] within the box
+    outside = c_old + torch.tensor([0.0, 0.0, 3.0]) + torch.rand(10, 3, generator=g)  # [10, 3] a wall behind it
+    opt.points = torch.nn.Parameter(torch.cat([inside, outside[:9]]))  # 9 % outside: not more than the share
+    opt.check_bounds(5)
+    assert opt.box.radius == r_old and opt.near == 0.4 and opt.bounds_note is None
+    opt.points = torch.nn.Parameter(torch.cat([inside[:80], outside]))  # 11 % outside: refuted
+    x = c_old + (torch.rand(64, 3, generator=g) * 2 - 1) * 0.3  # [64, 3] world points inside the old box
+    d = torch.nn.functional.normalize(torch.randn(64, 3, generator=g), dim=-1)
+    with torch.no_grad():
+        rgb0, sigma0 = opt.field(opt.box.normalise(x), d)
+    opt.check_bounds(6)
+    assert opt.box.radius == cfg.box_radius and torch.allclose(opt.box.center, torch.tensor([0.0, 0.0, 1.0]))
+    assert (opt.near, opt.far, opt.box.spacing) == (cfg.near, cfg.far, "log")
+    assert opt.init_info["bounds"].startswith("scene from frame 6 (11% of 90") and opt.bounds_note
+    with torch.no_grad():
+        rgb1, sigma1 = opt.field(opt.box.normalise(x), d)
+    # the planes were resampled (bilinear of bilinear): close, not equal, and far closer than a fresh field
+    assert torch.allclose(rgb1, rgb0, atol=0.02) and (sigma1 - sigma0).abs().max() < 0.05 * sigma0.abs().max()
+    before = opt.box
+    opt.points = torch.nn.Parameter(outside)
+    opt.check_bounds(7)  # scene bounds now: nothing more to give way
+    assert opt.box is before
+
+
+def test_scene_box_switches_on_contraction_once_the_tracks_leave_it():
+    """check_bounds with scene bounds and scene_max_outside < 1: more than that share of the points beyond the box
+    (a far wall) switches contraction on (the same box, now the inner 3/4 of the planes) and moves far out to hold
+    the points' depths; the field is unchanged inside the box; with the default (1) nothing happens."""
+    from ctnerf_lite.ctnerf import Optimiser, Tracks, project
+
+    g = torch.Generator().manual_seed(0)
+    near_pts = torch.tensor([0.0, 0.0, 1.0]) + (torch.rand(80, 3, generator=g) * 2 - 1)  # [80, 3] in the box
+    wall = torch.cat([torch.rand(20, 2, generator=g) * 8 - 4, torch.full((20, 1), 20.0)], 1)  # [20, 3] z = 20
+    for share, switches in [(1.0, False), (0.1, True)]:
+        cfg = get_config("smoke", plane_res=(32, 64), scene_max_outside=share)
+        opt = Optimiser(np.zeros((4, 24, 32, 3), np.float32), np.eye(3), cfg, matcher=None)
+        opt.points = torch.nn.Parameter(torch.cat([near_pts, wall]))
+        opt.tracks = Tracks(torch.zeros(100, dtype=torch.long), torch.zeros(100, 2), torch.arange(100), 100)
+        x = torch.tensor([0.0, 0.0, 1.0]) + (torch.rand(64, 3, generator=g) * 2 - 1) * 0.9  # [64, 3] inside
+        d = torch.nn.functional.normalize(torch.randn(64, 3, generator=g), dim=-1)
+        with torch.no_grad():
+            rgb0, sigma0 = opt.field(opt.box.normalise(x), d)
+        opt.check_bounds(5)
+        assert opt.box.contract == switches and opt.box.radius == cfg.box_radius
+        if not switches:
+            assert opt.far == cfg.far and "bounds" not in opt.init_info
+            continue
+        _, z = project(opt.points.detach(), opt.poses([0] * 100), opt.Ks[[0] * 100])
+        assert opt.far == pytest.approx(1.2 * float(z.detach().quantile(0.98))) and opt.far > 20
+        assert opt.init_info["bounds"].startswith("contracted from frame 5 (20% of 100")
+        with torch.no_grad():
+            rgb1, sigma1 = opt.field(opt.box.normalise(x), d)
+        assert torch.allclose(rgb1, rgb0, atol=0.02) and (sigma1 - sigma0).abs().max() < 0.05 * sigma0.abs().max()
+        opt.check_bounds(6)  # contracted: nothing more to do
+        assert opt.init_info["bounds"].startswith("contracted from frame 5")
 
 
 def test_paper_schedule_flag_sets_every_lever_and_explicit_flags_win():

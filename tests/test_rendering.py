@@ -131,6 +131,43 @@ def test_triplane_against_a_hand_written_forward(alpha):
     assert torch.allclose(rgb, torch.sigmoid(f.rgb(h)), atol=1e-12)
 
 
+@pytest.mark.parametrize("scale,shift", [((1.0, 1.0, 1.0), (0.0, 0.0, 0.0)), ((2.4, 2.4, 2.4), (0.2, -0.1, 0.5)),
+                                         ((1.5, 2.0, 3.0), (0.0, 0.3, -0.6))])
+def test_triplane_rebox_keeps_the_field_where_the_old_box_was(scale, shift):
+    """rebox(scale, shift): the field at new coordinates y equals the old field at y * scale + shift.  Planes that
+    are linear in their texel coordinates are reproduced exactly by bilinear resampling, so inside the old box
+    (between its outermost texel centres) the densities and colours agree to rounding; texels beyond it are fresh
+    initial features (|f| <= init_scale); scale 1, shift 0 is the identity."""
+    torch.manual_seed(0)
+    f = TriPlaneField((32, 64), 2, 16, init_scale=0.1).double()
+    with torch.no_grad():
+        for P in f.planes:
+            r = P.shape[-1]
+            t = (torch.arange(r, dtype=torch.float64) + 0.5) / r * 2 - 1
+            vv, uu = torch.meshgrid(t, t, indexing="ij")
+            coef = torch.randn(3, 2, 3, dtype=torch.float64)  # [plane, channel, (u, v, 1)]
+            P.copy_(coef[..., 0, None, None] * uu + coef[..., 1, None, None] * vv + coef[..., 2, None, None])
+    old = [P.detach().clone() for P in f.planes]
+    # old coordinates whose neighbouring new texels (at most 2 * 3 / 32 apart in old units) all lie inside the old
+    # texel centres (|u| <= 1 - 1 / 32): where the resampled planes are exact
+    x_old = torch.rand(200, 3, dtype=torch.float64) * 1.4 - 0.7
+    sc, sh = torch.tensor(scale, dtype=torch.float64), torch.tensor(shift, dtype=torch.float64)
+    y = (x_old - sh) / sc  # the same points in the new coordinates
+    d = torch.zeros_like(x_old)
+    rgb0, sigma0 = f(x_old, d)
+    f.rebox(sc, sh, torch.Generator().manual_seed(1))
+    rgb1, sigma1 = f(y, d)
+    assert torch.allclose(sigma1, sigma0, atol=1e-9) and torch.allclose(rgb1, rgb0, atol=1e-9)
+    if scale == (1.0, 1.0, 1.0):
+        assert all(torch.allclose(P, Q, atol=1e-12) for P, Q in zip(f.planes, old))
+    else:
+        P, r = f.planes[-1], f.planes[-1].shape[-1]
+        t = (torch.arange(r, dtype=torch.float64) + 0.5) / r * 2 - 1
+        far_u = (t * sc[0] + sh[0]).abs() > 1  # columns of the xy plane beyond the old box along x
+        assert far_u.any() and (P[0][:, :, far_u].abs() <= 0.1).all()
+        assert not torch.allclose(P[0][:, :, far_u], old[-1][0][:, :, far_u])
+
+
 def test_sample_depths_inverse_depth_spacing():
     t = sample_depths(3, 16, 1.0, 10.0, stratified=False)
     disp = 1 / t

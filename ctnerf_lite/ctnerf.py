@@ -1604,7 +1604,7 @@ class Optimiser:
         self.field = make_field(cfg).to(self.dev)
         self.field_opt = torch.optim.Adam(self.field.parameters(), cfg.lr_field)
         self.poses = Poses(self.N).to(self.dev)
-        self.box = SceneBox(torch.tensor([0.0, 0.0, 1.0]), cfg.box_radius, cfg.contract, spacing=self.spacing(False))
+        self.box = self.scene_box()
         self.near, self.far = cfg.near, cfg.far
         self.train, self.test = split_frames(self.N, cfg.test_every)
         self.pairs: dict = {}  # (i, j) -> (q, p, conf) tensors, i < j
@@ -1758,6 +1758,11 @@ class Optimiser:
         nb = {a if b == i else b for a, b in (self.edges if edges is None else edges) if i in (a, b)}
         return sorted(nb, key=lambda k: (abs(k - i), -k))
 
+    def scene_box(self) -> SceneBox:
+        """The configured scene box: cfg.box_radius around the point one unit in front of the first camera."""
+        return SceneBox(torch.tensor([0.0, 0.0, 1.0]), self.cfg.box_radius, self.cfg.contract,
+                        spacing=self.spacing(False))
+
     def spacing(self, object_box: bool) -> str:
         """Depth spacing of the rays: cfg.spacing, 'auto' resolved to 'log' for the configured scene bounds (a
         room: fine steps far away as well as near) and 'inverse' for an object box (see README, levers)."""
@@ -1909,8 +1914,9 @@ class Optimiser:
         share = float((y.abs() > 1).any(-1).float().mean())
         was = self.init_info.get("bounds", "fixed")
         if was.startswith("object") and share > cfg.object_max_outside:
-            center, radius, contract = torch.tensor([0.0, 0.0, 1.0]), cfg.box_radius, False  # see SceneBox
-            near, far, spacing, why = cfg.near, cfg.far, self.spacing(False), "object box"
+            box = self.scene_box()
+            center, radius, contract = box.center, box.radius, False
+            near, far, spacing, why = cfg.near, cfg.far, box.spacing, "object box"
         elif not was.startswith(("object", "contracted", "extended")) and share > cfg.scene_max_outside:
             center, radius, contract = self.box.center, self.box.radius, True
             T = self.tracks

@@ -67,7 +67,7 @@ def cmd_demo(a) -> int:
     return main(["eval", str(out / "ctnerf"), str(data), "--plots"])
 
 
-def _parse_value(v: str):
+def parse_value(v: str):
     import json
 
     try:
@@ -91,7 +91,7 @@ def config_from_args(a):
             over[name] = getattr(a, name)
     for kv in a.set or []:
         k, _, v = kv.partition("=")
-        val = _parse_value(v)
+        val = parse_value(v)
         over[k] = tuple(val) if isinstance(val, list) else val
     return get_config(a.preset, **over)
 
@@ -360,7 +360,7 @@ def cmd_run(a) -> int:
     return 0
 
 
-def _run_scene(out: Path, data: str | None):
+def load_run(out: Path, data: str | None = None):
     """The DATA of run folder ``out``, loaded as the run loaded it (its checkpoint's fingerprint), and the
     checkpoint (or None).  Refuses when the images differ from the run's."""
     import hashlib
@@ -391,7 +391,7 @@ def cmd_eval(a) -> int:
 
     from ctnerf_lite.evaluation import evaluate, summary_line
 
-    scene, state = _run_scene(Path(a.out), a.data)
+    scene, state = load_run(Path(a.out), a.data)
     if scene.c2w is None and not a.json:
         print(f"note: {a.data or 'DATA'} has no ground-truth poses: image metrics only", file=sys.stderr)
     try:
@@ -425,7 +425,7 @@ def cmd_table(a) -> int:
         want = "all" if a.all_frames else "registered"
         r = json.loads(cached.read_text()) if cached.is_file() and not a.fresh else {}
         if r.get("align") != a.align or r.get("frames", "registered") != want:
-            scene, state = _run_scene(Path(out), a.data)
+            scene, state = load_run(Path(out), a.data)
             r = evaluate(Path(out), scene, a.align, state=state, frames=want)
             cached.write_text(json.dumps(r, indent=2))
         r["label"] = Path(out).name

@@ -225,6 +225,10 @@ class Config:
     the essential-matrix rotation, whichever has the lower epipolar error)."""
     init_rot: str = "essential"
     """Rotations of the first frames: 'fixed' (identity, the paper) or 'essential' (from the essential matrix)."""
+    init_loop_deg: float = 10.0
+    """With 'essential' rotations: when the first three frames' essential-matrix rotations disagree around their
+    loop by more than this (deg), the edge whose matches the other two explain best is left out of the chain that
+    places them (a wrong two-view solution, e.g. on repetitive texture, would fix the gauge); 0 = off."""
     quality_min_matches: int = 50
     """A frame counts as registered only with at least this many verified matches to other posed frames."""
     quality_max_sampson_px: float = 0.5
@@ -329,7 +333,7 @@ RANGES = {
     "scene_max_outside": (0, 1), "batch_rays": (1, 1 << 20), "n_m": (1, 1 << 24),
     "t_m": (0, 1),
     "n_s_total": (1, 1 << 20), "reproj_weight": (0, INF), "reproj_cap": (0, INF), "epipolar_weight": (0, INF),
-"rot_weight": (0, INF), "rot_huber_deg": (1e-6, 180),
+"rot_weight": (0, INF), "rot_huber_deg": (1e-6, 180), "init_loop_deg": (0, 180),
     "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
     "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "ds_angle_deg": (1e-6, 180),
     "track_max_px": (1e-3, INF), "polish_iters": (0, 1 << 20), "polish_field_iters": (0, 1 << 30),
@@ -381,14 +385,15 @@ PRESETS: dict[str, Config] = {
 }
 
 
-PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", epipolar_weight=0.0,
-                      reproj_weight=1.0, bounds="fixed", rot_weight=0.0, tracks=False, ba_weight=0.0, ds_weight=0.0,
-                      polish_iters=0, reregister=False, defer=False, edge_max_sampson_px=0.0)
+PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", init_loop_deg=0.0,
+                      epipolar_weight=0.0, reproj_weight=1.0, bounds="fixed", rot_weight=0.0, tracks=False,
+                      ba_weight=0.0, ds_weight=0.0, polish_iters=0, reregister=False, defer=False,
+                      edge_max_sampson_px=0.0)
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
-edges only, tracking from P_{i-1}, the first rotations held at identity, no epipolar or relative-rotation term,
-the configured bounds, no tracks / sparse BA / depth supervision / final BA polish, no deferral of failed frames,
-no pruning of edges.  Field-side additions (tri-plane field, distortion loss, matching upsampled below 480 px) stay
-as the preset has them."""
+edges only, tracking from P_{i-1}, the first rotations held at identity (so no loop check of them), no epipolar or
+relative-rotation term, the configured bounds, no tracks / sparse BA / depth supervision / final BA polish, no
+deferral of failed frames, no pruning of edges.  Field-side additions (tri-plane field, distortion loss, matching
+upsampled below 480 px) stay as the preset has them."""
 
 
 def get_config(name: str = "lite", **overrides) -> Config:

@@ -1260,6 +1260,71 @@ def centre_given_rotation(X: np.ndarray, p: np.ndarray, K: np.ndarray, R: np.nda
     return C, int((px_err(C) < reproj_px).sum())
 
 
+def translation_given_rotation(q: np.ndarray, p: np.ndarray, K: np.ndarray, K2: np.ndarray, R: np.ndarray,
+                               px: float = 1.0, iters: int = 200, seed: int = 0):
+    """Direction of camera 2's centre in camera 1's frame when their relative rotation R (c2w_2's, in camera 1)
+    is known, from matches q [M,2] (image 1) <-> p [M,2] (image 2).
+
+    The rays x1 = K^-1 q and R x2 (x2 = K2^-1 p) and the baseline t are coplanar: t . (x1 x R x2) = 0, linear
+    in t.  RANSAC over 2-point samples (t = a_i x a_j), then the inliers' null vector (SVD); inliers are matches
+    within ``px`` Sampson pixels.  What a rotation is worth to these matches: the count answers it without
+    depth.  -> (t [3] unit, n_inliers) or None.
+    """
+    if len(q) < 6:
+        return None
+    x1 = np.concatenate([q, np.ones((len(q), 1))], 1) @ np.linalg.inv(K).T  # [M,3]
+    x2 = np.concatenate([p, np.ones((len(p), 1))], 1) @ np.linalg.inv(K2).T  # [M,3]
+    A = np.cross(x1, x2 @ R.T)  # [M,3], rows a_m with a_m . t = 0
+    A /= np.maximum(np.linalg.norm(A, axis=1, keepdims=True), 1e-12)
+    qt, pt = torch.from_numpy(np.asarray(q, np.float64)), torch.from_numpy(np.asarray(p, np.float64))
+    Kt, K2t, eye = torch.from_numpy(np.asarray(K, np.float64)), torch.from_numpy(np.asarray(K2, np.float64)), \
+        torch.eye(4, dtype=torch.float64)
+
+    def err(t):  # Sampson px of every match for the poses I and [R | t]
+        c2w = eye.clone()
+        c2w[:3, :3], c2w[:3, 3] = torch.from_numpy(R), torch.from_numpy(t)
+        return sampson_px(qt, pt, eye, c2w, Kt, K2t).numpy()
+
+    rng = np.random.default_rng(seed)
+    best = None
+    for _ in range(iters):
+        i, j = rng.choice(len(q), 2, replace=False)
+        t = np.cross(A[i], A[j])
+        if np.linalg.norm(t) < 1e-9:
+            continue
+        inl = err(t / np.linalg.norm(t)) < px
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    if best is None or best.sum() < 2:
+        return None
+    t = np.linalg.svd(A[best])[2][-1]
+    return t, int((err(t) < px).sum())
+
+
+def init_loop(rels: dict, pairs: dict, Ks: dict, px: float = 1.0):
+    """Beyond the paper: do the first three frames' two-view solutions agree around their loop, and if not, which
+    one do the other two explain best?
+
+    rels: {(a, b): c2w of b in a's frame [4,4]} for the edges (0,1), (1,2), (0,2) of frames 0 < 1 < 2 (keys are
+    frame ids); pairs: {(a, b): (q, p)} their matches (numpy [M,2]); Ks: frame -> K [3,3].  For each edge, its
+    matches' inliers under its own rotation against under the rotation the other two edges predict (each with
+    its best translation, :func:`translation_given_rotation`): the edge that loses the smallest share is the
+    one the loop leaves out.  -> {"loop_deg", "loss" {edge: share}, "drop" edge}.
+    """
+    (a, b), (_, c) = sorted(rels)[:2]  # (0,1) and (0,2)
+    R = {k: np.asarray(v[:3, :3], np.float64) for k, v in rels.items()}
+    pred = {(a, b): R[(a, c)] @ R[(b, c)].T, (b, c): R[(a, b)].T @ R[(a, c)], (a, c): R[(a, b)] @ R[(b, c)]}
+    loss = {}
+    for e in ((a, b), (b, c), (a, c)):
+        q, p = pairs[e]
+        own = translation_given_rotation(q, p, Ks[e[0]], Ks[e[1]], R[e], px)
+        other = translation_given_rotation(q, p, Ks[e[0]], Ks[e[1]], pred[e], px)
+        n_own, n_other = (own[1] if own else 0), (other[1] if other else 0)
+        loss[e] = (n_own - n_other) / max(n_own, 1)
+    return {"loop_deg": float(rotation_error_deg(pred[(a, c)], R[(a, c)])), "loss": loss,
+            "drop": min(loss, key=loss.get)}
+
+
 def object_bounds(X: np.ndarray, max_radius: float, ratio: float = 2.0):
     """Beyond the paper: a tight field box for a compact object seen from outside, from triangulated points.
 
@@ -2010,6 +2075,8 @@ class Optimiser:
         if s.name == "init":
             entry["bounds"] = self.init_info.get("bounds", f"fixed: box radius {self.box.radius:.2f}, "
                                                            f"near {self.near:.2f}, far {self.far:.2f}")
+            if "loop" in self.init_info:
+                entry["loop"] = self.init_info["loop"]
         entry.update(self.depth_diagnostic(s.frame))
         self.log.append(entry)
         self.stage_count += 1
@@ -2044,10 +2111,15 @@ class Optimiser:
         cfg = self.cfg
         init = self.train[:cfg.n_init]
         self.active = list(init)
+
+        # each frame is placed from an earlier-placed one by their essential matrix: a chain along the sequence
+        chain = [(init[n - 1], k) for n, k in enumerate(init[1:], 1)]
+        rels = {e: self.two_view(*e) for e in chain}
+        if cfg.init_rot == "essential" and cfg.init_loop_deg > 0 and len(init) >= 3:
+            chain = self.init_loop_chain(init[:3], rels) + chain[2:]
         scale = 1.0
-        # the run's unit: the median depth of the first pair's triangulated matches (RGB only)
-        q, p, c = self.pair(init[0], init[1])
-        first = essential_init(q.numpy(), p.numpy(), self.Ks_np[init[0]], self.Ks_np[init[1]]) if len(q) >= 8 else None
+        # the run's unit: the median depth of the first placed pair's triangulated matches (RGB only)
+        first = rels[chain[0]] if chain else None
         if first is not None:
             scale = 1.0 / first[1]
             b = object_bounds(first[3] * scale, cfg.box_radius) if cfg.bounds == "auto" else None
@@ -2057,10 +2129,10 @@ class Optimiser:
                 self.near, self.far = min(b[2], cfg.far), min(b[3], cfg.far)
                 self.init_info["bounds"] = f"object: box radius {b[1]:.2f} at {np.round(b[0], 2).tolist()}, " \
                                            f"near {self.near:.2f}, far {self.far:.2f}"
-        prev = torch.eye(4)
-        for n, k in enumerate(init[1:], 1):
-            q, p, c = self.pair(init[n - 1], k)
-            rel = essential_init(q.numpy(), p.numpy(), self.Ks_np[init[n - 1]], self.Ks_np[k])
+        placed = {init[0]: torch.eye(4)}
+        for a, k in chain:
+            rel = rels[(a, k)]
+            prev = placed[a]
             c2w = prev.clone()
             if rel is not None:
                 R_rel = torch.tensor(rel[0][:3, :3], dtype=torch.float32)
@@ -2069,7 +2141,7 @@ class Optimiser:
                     c2w[:3, :3] = prev[:3, :3] @ R_rel
                 c2w[:3, 3] = prev[:3, 3] + prev[:3, :3] @ t_rel
             self.poses.set(k, c2w)
-            prev = c2w
+            placed[k] = c2w
         for k in init[1:]:
             self.add_edges(k)
         self.update_tracks(init)
@@ -2077,6 +2149,51 @@ class Optimiser:
         self.run_stage(self.init_stage())
         if sum(len(self.prune_edges(k)) for k in init):  # an init edge that disagrees with the others: out
             self.update_tracks(init)
+
+    def init_loop_chain(self, f3: list, rels: dict) -> list:
+        """Beyond the paper (cfg.init_loop_deg): the chain that places the first three frames f3 = [a, b, c].
+
+        Their three two-view solutions close a loop; when its rotations disagree by more than cfg.init_loop_deg,
+        one of them is wrong (planar or repetitive texture can give a confident wrong essential matrix, which
+        then fixes the gauge and every later frame).  The edge whose matches the other two edges' rotation
+        explains best (:func:`init_loop`) is left out: (a,b) -> place c from a, then b from c; (b,c) -> b and c
+        both from a; (a,c) -> the sequence chain, unchanged.  ``rels`` gains the edges used.  -> [(from, to)]."""
+        a, b, c = f3
+        chain = [(a, b), (b, c)]
+        fresh = [d for d in (self.pairs, self.judge) if (a, c) not in d]
+        rels[(a, c)] = self.two_view(a, c)
+
+        def keep(note):  # the chain as without the check, and the run too: (a, c)'s matches are left for later
+            self.init_info["loop"] = note
+            for d in fresh:  # (the pairs' order decides how matches are drawn, so it stays as it was)
+                d.pop((a, c), None)
+            rels.pop((a, c), None)
+            return chain
+
+        if any(rels[e] is None for e in ((a, b), (b, c), (a, c))):
+            return keep("not checked: an edge of the first three frames has no two-view solution")
+        sparse = self.sparse_pairs()
+        pairs = {e: tuple(t.numpy() for t in sparse[e][:2]) for e in ((a, b), (b, c), (a, c))}
+        res = init_loop({e: rels[e][0] for e in pairs}, pairs, self.Ks_np)
+        lost = ", ".join(f"{e[0]}-{e[1]} {v:.0%}" for e, v in res["loss"].items())
+        note = f"loop {res['loop_deg']:.1f} deg (inliers lost under the other edges' rotation: {lost})"
+        if res["loop_deg"] <= self.cfg.init_loop_deg:
+            return keep(note + f"; within {self.cfg.init_loop_deg:g}: chain kept")
+        d = res["drop"]
+        if d == (a, c):
+            return keep(note + f"; edge {a}-{c} left out: chain kept")
+        self.init_info["loop"] = note + f"; edge {d[0]}-{d[1]} left out"
+        if d == (a, b):
+            inv = rels[(b, c)]
+            rels[(c, b)] = (torch.linalg.inv(torch.as_tensor(inv[0], dtype=torch.float64)).numpy(),) + inv[1:]
+            return [(a, c), (c, b)]
+        return [(a, b), (a, c)]  # (b, c) left out
+
+    def two_view(self, a: int, b: int):
+        """Frames (a, b)'s essential-matrix solution (:func:`essential_init`: c2w of b in a's frame with unit
+        baseline, median depth, inliers, points [M,3]) or None."""
+        q, p, _ = self.pair(a, b)
+        return essential_init(q.numpy(), p.numpy(), self.Ks_np[a], self.Ks_np[b]) if len(q) >= 8 else None
 
     def initial_pose(self, i: int, edges=None) -> torch.Tensor:
         """P_i's start (cfg.track_init): 'previous' = P_{i-1} (paper); 'pnp' = PnP-RANSAC against the rendered depth

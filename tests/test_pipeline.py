@@ -12,6 +12,7 @@ from ctnerf_lite.ctnerf import (
     centre_given_rotation,
     compose_update,
     essential_init,
+    init_loop,
     make_optimiser,
     object_bounds,
     pnp_init,
@@ -19,6 +20,7 @@ from ctnerf_lite.ctnerf import (
     rotation_error_deg,
     run,
     split_frames,
+    translation_given_rotation,
 )
 from ctnerf_lite.matchers import match
 from data_tools import load_scene
@@ -503,6 +505,85 @@ def test_essential_init_where_usac_raises_uses_ransac(monkeypatch):
     rel, _, n_inl, _ = essential_init(q, p + rng.normal(0, 0.2, p.shape), K)
     assert calls == [cv2.USAC_MAGSAC, cv2.RANSAC]
     assert rotation_error_deg(rel[:3, :3], c2w[:3, :3]) < 0.3 and n_inl >= 0.9 * len(X)
+
+
+def test_translation_given_rotation_recovers_the_baseline_direction():
+    """Known rotation, 30 % outliers: the direction of the baseline comes back, and a rotation 5 deg off explains
+    far fewer matches (what the init's loop check weighs)."""
+    K, X, q, p, c2w, rng = _points_and_view()
+    bad = rng.random(len(p)) < 0.3
+    p_noisy = p + rng.normal(0, 0.2, p.shape)
+    p_noisy[bad] += rng.uniform(-30, 30, (bad.sum(), 2))
+    t, n = translation_given_rotation(q, p_noisy, K, K, c2w[:3, :3])
+    t_true = c2w[:3, 3] / np.linalg.norm(c2w[:3, 3])
+    assert np.degrees(np.arccos(min(abs(t @ t_true), 1.0))) < 1.0  # measured 0.2 deg (sign is not fixed)
+    assert (~bad).sum() * 0.9 <= n <= (~bad).sum() + 0.05 * len(p)
+    off = c2w[:3, :3] @ cv2_rodrigues([0, np.radians(5), 0])
+    assert translation_given_rotation(q, p_noisy, K, K, off)[1] < 0.5 * n
+    assert translation_given_rotation(q[:4], p[:4], K, K, c2w[:3, :3]) is None
+
+
+def _three_views(seed=0, n=300):
+    """Points seen by three cameras a little apart, exact matches with 0.2 px noise: (K, c2w [3,4,4], pairs)."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]])
+    X = np.concatenate([rng.uniform(-1.5, 1.5, (n, 2)), rng.uniform(2, 5, (n, 1))], 1)
+    c2w = np.stack([np.eye(4)] + [compose_update(torch.eye(4, dtype=torch.float64), torch.tensor(
+        [0.3 * k, -0.05 * k, 0.05, 0.02, -0.12 * k, 0.03 * k], dtype=torch.float64)).numpy() for k in (1, 2)])
+    pairs = {}
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        qa, pb = _project_matches(X, c2w[a], c2w[b], K)
+        pairs[(a, b)] = (qa + rng.normal(0, 0.2, qa.shape), pb + rng.normal(0, 0.2, pb.shape))
+    return K, c2w, pairs
+
+
+@pytest.mark.parametrize("wrong", [(0, 1), (1, 2), (0, 2)])
+def test_init_loop_leaves_out_the_edge_the_other_two_contradict(wrong):
+    """Three exact two-view solutions close their loop; one turned by 15 deg opens it by 15 deg, and it is the
+    edge left out (its matches fit the other two's rotation; theirs do not fit one built from it)."""
+    K, c2w, pairs = _three_views()
+    rels = {(a, b): np.linalg.inv(c2w[a]) @ c2w[b] for a, b in pairs}
+    res = init_loop(rels, pairs, {0: K, 1: K, 2: K})
+    assert res["loop_deg"] < 1e-6
+    rels[wrong] = rels[wrong].copy()
+    rels[wrong][:3, :3] = rels[wrong][:3, :3] @ cv2_rodrigues([0.1, np.radians(15), 0.0]) @ cv2_rodrigues([-0.1, 0, 0])
+    res = init_loop(rels, pairs, {0: K, 1: K, 2: K})
+    assert abs(res["loop_deg"] - 15) < 0.5 and res["drop"] == wrong, res
+    assert res["loss"][wrong] < 0 and all(v > 0.3 for e, v in res["loss"].items() if e != wrong), res
+
+
+def test_init_places_the_first_frames_around_a_wrong_first_pair(orbit96, monkeypatch):
+    """cfg.init_loop_deg: when frames 0-1's two-view rotation is wrong (turned 20 deg, as a repetitive texture's
+    essential matrix can be), frame 2 is placed from frame 0 and frame 1 from frame 2, and both keep their true
+    rotations; with the check off the wrong rotation fixes frames 1 and 2; within the threshold nothing changes."""
+    imgs, _, K, gt = orbit96
+    cfg = get_config("smoke", test_every=0, **TINY)
+    rel_gt = lambda P: np.linalg.inv(P[0]) @ P  # noqa: E731
+    true = rel_gt(gt[:3])
+
+    def build(deg, turn):
+        opt = make_optimiser(imgs[:3], K, cfg.replace(init_loop_deg=deg), _matcher(imgs, cfg))
+        real = opt.two_view
+
+        def turned(a, b):
+            out = real(a, b)
+            if (a, b) == (0, 1) and turn:
+                out = (out[0].copy(),) + out[1:]
+                out[0][:3, :3] = out[0][:3, :3] @ cv2_rodrigues([0, np.radians(20), 0])
+            return out
+
+        monkeypatch.setattr(opt, "two_view", turned)
+        opt.initialise()
+        return opt, rotation_error_deg(rel_gt(opt.poses().detach().double().numpy())[:, :3, :3], true[:, :3, :3])
+
+    opt, err = build(10.0, True)
+    assert "edge 0-1 left out" in opt.init_info["loop"] and err.max() < 1.0, (opt.init_info, err)  # 0.25, 0.18
+    off, err_off = build(0.0, True)
+    assert "loop" not in off.init_info and (err_off[1:] > 15).all(), err_off  # 20.3, 20.2: the chain carries it
+    kept, err_kept = build(10.0, False)
+    plain, err_plain = build(0.0, False)
+    assert "chain kept" in kept.init_info["loop"] and err_kept.max() < 1.0  # 0.31, 0.21
+    assert torch.equal(kept.poses().detach(), plain.poses().detach())
 
 
 def test_best_track_init_runs_and_reports_its_choice(orbit96):

@@ -1802,8 +1802,7 @@ class Optimiser:
         """The relative rotation R_a^T R_b that edge (a, b)'s verified matches give (USAC essential matrix, from
         :func:`essential_init`); None when fewer than cfg.min_edge_matches inliers support one.  Cached."""
         if (a, b) not in self.rel_rot:
-            q, p, _ = self.pair(a, b)
-            r = essential_init(q.numpy(), p.numpy(), self.Ks_np[a], self.Ks_np[b]) if len(q) >= 8 else None
+            r = self.two_view(a, b)
             ok = r is not None and r[2] >= max(self.cfg.min_edge_matches, 8)
             self.rel_rot[(a, b)] = torch.as_tensor(r[0][:3, :3], dtype=torch.float32, device=self.dev) if ok else None
         return self.rel_rot[(a, b)]

@@ -293,39 +293,63 @@ def _lightglue_models():
     return _LG_CACHE["models"]
 
 
-def match_lightglue(img1, img2, n_features: int = 2048, upsample_below: int = 320, min_conf: float = 0.0):
-    """kornia DISK + LightGlue (weights needed locally).  -> q, p, conf (LightGlue's match scores)."""
+def disk_features(img, n_features: int = 2048, upsample_below: int = 320):
+    """DISK keypoints and descriptors of one image (kornia, weights needed locally), computed once and kept in
+    memory like :func:`sift_features`, so that a keypoint matched in several pairs has the same coordinates in each
+    (what :func:`ctnerf_lite.ctnerf.build_tracks` joins on).
+
+    -> kp [K,2] in input pixels (+0.5 centres), desc [K,128] float32, and the size (w, h) DISK saw.
+    """
     import torch
     import torch.nn.functional as F
 
-    disk, lg = _lightglue_models()
-    a, b = _to_numpy(img1), _to_numpy(img2)
+    a = _to_numpy(img)
+    key = ("disk", _image_hash(a), n_features, upsample_below)
+    if key in _FEATURES:
+        return _FEATURES[key]
+    disk, _lg = _lightglue_models()
     s = upsample_factor(a.shape[1], upsample_below)
+    t = torch.from_numpy(np.ascontiguousarray(a, np.float32)).permute(2, 0, 1)[None]  # [1,3,H,W]
+    if s != 1:
+        t = F.interpolate(t, scale_factor=s, mode="bicubic", align_corners=False).clamp(0, 1)
+    with torch.no_grad():
+        f = disk(t, n_features, pad_if_not_divisible=True)[0]
+    kp = (f.keypoints.double().numpy() + 0.5) / s  # DISK keypoints sit at integer pixel centres
+    out = (kp, f.descriptors.float().numpy(), (t.shape[-1], t.shape[-2]), s)
+    if len(_FEATURES) >= _FEATURES_MAX:
+        _FEATURES.pop(next(iter(_FEATURES)))
+    _FEATURES[key] = out
+    return out
 
-    def prep(x):
-        t = torch.from_numpy(x).permute(2, 0, 1)[None]
-        H, W = t.shape[-2:]
-        if s != 1:
-            t = F.interpolate(t, scale_factor=s, mode="bicubic", align_corners=False).clamp(0, 1)
-        h16, w16 = (t.shape[-2] // 16) * 16, (t.shape[-1] // 16) * 16  # DISK wants multiples of 16
-        return t[..., :h16, :w16]
+
+def match_lightglue(img1, img2, n_features: int = 2048, upsample_below: int = 320, min_conf: float = 0.0,
+                    ransac_px: float = 1.0):
+    """kornia DISK (once per image) + LightGlue + MAGSAC, the verification SIFT's matches get (weights needed
+    locally).  -> q [M,2], p [M,2], conf [M] (LightGlue's match scores)."""
+    import torch
+
+    _disk, lg = _lightglue_models()
+    (k1, d1, size1, s1), (k2, d2, size2, s2) = (disk_features(x, n_features, upsample_below) for x in (img1, img2))
+    empty = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+    if len(k1) < 8 or len(k2) < 8:
+        return empty
+
+    def side(k, d, size, s):  # LightGlue's input: keypoints in the pixels DISK saw
+        return {"keypoints": torch.from_numpy(k * s - 0.5).float()[None], "descriptors": torch.from_numpy(d)[None],
+                "image_size": torch.tensor([size], dtype=torch.float32)}
 
     with torch.no_grad():
-        ta, tb = prep(a), prep(b)
-        fa = disk(ta, n_features, pad_if_not_divisible=True)[0]
-        fb = disk(tb, n_features, pad_if_not_divisible=True)[0]
-        def side(f, t):
-            size = torch.tensor([[t.shape[-1], t.shape[-2]]], dtype=torch.float32)
-            return {"keypoints": f.keypoints[None], "descriptors": f.descriptors[None], "image_size": size}
-
-        out = lg({"image0": side(fa, ta), "image1": side(fb, tb)})
-    m = out["matches"][0]
-    sc = out["scores"][0]
-    q = (fa.keypoints[m[:, 0]].numpy() + 0.5) / s  # DISK keypoints sit at integer pixel centres
-    p = (fb.keypoints[m[:, 1]].numpy() + 0.5) / s
-    c = sc.numpy()
+        out = lg({"image0": side(k1, d1, size1, s1), "image1": side(k2, d2, size2, s2)})
+    m, c = out["matches"][0].numpy(), out["scores"][0].numpy().astype(np.float64)
     keep = c > min_conf
-    return q[keep], p[keep], c[keep]
+    m, c = m[keep], c[keep]
+    if len(m) < 8:
+        return empty
+    q, p = k1[m[:, 0]], k2[m[:, 1]]
+    _F, ok = find_fundamental(q, p, ransac_px)
+    if not ok.any():
+        return empty
+    return q[ok], p[ok], c[ok]
 
 
 def match_roma(img1, img2, n: int = 10000):
@@ -385,7 +409,7 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("CTNERF_CACHE", Path.home() / ".cache" / "ctnerf-lite")) / "matches"
 
 
-CACHE_VERSION = 2  # bump when a matcher's output changes for the same settings
+CACHE_VERSION = 3  # bump when a matcher's output changes for the same settings
 
 
 def cache_key(img1, img2, method: str, kw: dict) -> str:

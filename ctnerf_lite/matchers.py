@@ -298,7 +298,8 @@ def disk_features(img, n_features: int = 2048, upsample_below: int = 320):
     memory like :func:`sift_features`, so that a keypoint matched in several pairs has the same coordinates in each
     (what :func:`ctnerf_lite.ctnerf.build_tracks` joins on).
 
-    -> kp [K,2] in input pixels (+0.5 centres), desc [K,128] float32, and the size (w, h) DISK saw.
+    -> kp [K,2] in input pixels (+0.5 centres), desc [K,128] float32, the size (w, h) of the image DISK saw and
+    its upsampling factor s (LightGlue takes the keypoints in those pixels: kp * s - 0.5).
     """
     import torch
     import torch.nn.functional as F

@@ -866,7 +866,7 @@ def triangulate_tracks(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fram
 
 
 def multiview_residuals(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, min_views: int = 3,
-                        inlier_px: float = 2.0) -> dict:
+                        inlier_px: float = 2.0, keep: bool = False) -> dict:
     """Leave-one-out multi-view residuals: for each frame k of ``frames``, its observations in tracks seen by >=
     ``min_views`` frames, reprojected from the points triangulated from the *other* frames only
     (:func:`triangulate_tracks` on the tracks through frame k, its best pair and inliers chosen without k).
@@ -874,7 +874,7 @@ def multiview_residuals(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fra
     A pairwise check (epipolar error) can be passed by poses that are wrong in a way each pair agrees with
     (repetitive texture, a baseline of the wrong length); a point seen by three or more views cannot be placed
     for all of them at once by such poses.  -> {k: {"mv_obs", "mv_median_px", "mv_inlier_share"}} (share within
-    ``inlier_px``; a frame without such observations gets mv_obs 0).
+    ``inlier_px``; a frame without such observations gets mv_obs 0; with ``keep`` also "residuals" [mv_obs], px).
     """
     frames = [int(k) for k in frames]
     c2w, Ks = c2w.detach().double(), Ks.double()
@@ -897,8 +897,13 @@ def multiview_residuals(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fra
             r = torch.where(z > 0, (uv - sub.uv[o].double()).norm(dim=-1), torch.full_like(z, float("inf")))
             rec.update(mv_median_px=round(float(r.median()), 3),
                        mv_inlier_share=round(float((r < inlier_px).double().mean()), 3))
+            if keep:
+                rec["residuals"] = r
         out[k] = rec
     return out
+
+
+MV_MIN_OBS = 10  # observations of 3-view tracks a frame needs for a multi-view verdict of its own
 
 
 def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
@@ -908,8 +913,13 @@ def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
     The reconstruction is *inconsistent* when, over its frames, the median leave-one-out residual exceeds
     cfg.mv_max_median_px or the median inlier share is below cfg.mv_min_inlier_share: then no frame counts as
     registered (a wrong reconstruction is reported as failed), not even one with too few observations to be judged
-    itself.  Otherwise a frame fails alone when its residual exceeds both cfg.mv_frame_px and 4x the
-    reconstruction's median; frames with fewer than 10 such observations keep their pairwise verdict.
+    itself.  With fewer than 3 frames of MV_MIN_OBS such observations each, all their observations are judged
+    together; with fewer than MV_MIN_OBS in all, the reconstruction cannot be verified and fails too (measured on
+    synth_weak with ``--matcher lightglue``: frames 7-9 passed their pairwise checks at 47 deg with 11 such
+    observations, 17 % within 2 px, none of them with 10 of its own; with a LightGlue rung in the retry ladder (tried,
+    not kept), frames 12-14 at 163 deg with 7 observations at 8-21 px).  Otherwise a frame fails alone when its residual
+    exceeds both cfg.mv_frame_px and 4x the reconstruction's median (with at least 3 frames judged); frames with
+    fewer than MV_MIN_OBS such observations keep their pairwise verdict.
     recs: :func:`frame_quality` records (updated and returned).
     """
     ok = [r["frame"] for r in recs if r["registered"]]
@@ -917,24 +927,33 @@ def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
         return recs
     edges = [k for k in pairs if k[0] in ok and k[1] in ok]
     c2w = torch.nan_to_num(c2w.detach().double())
-    mv = multiview_residuals(build_tracks(pairs, edges), c2w, torch.as_tensor(np.asarray(Ks)), ok)
-    judged = [k for k in ok if mv[k]["mv_obs"] >= 10]
+    mv = multiview_residuals(build_tracks(pairs, edges), c2w, torch.as_tensor(np.asarray(Ks)), ok, keep=True)
+    pooled = torch.cat([mv[k].pop("residuals") for k in ok if "residuals" in mv[k]] + [torch.zeros(0).double()])
+    judged = [k for k in ok if mv[k]["mv_obs"] >= MV_MIN_OBS]
     for r in recs:
         r.update(mv.get(r["frame"], {}))
-    if len(judged) < 3:
-        return recs
-    med = float(np.median([mv[k]["mv_median_px"] for k in judged]))
-    share = float(np.median([mv[k]["mv_inlier_share"] for k in judged]))
+    unverified = len(pooled) < MV_MIN_OBS
+    if len(judged) >= 3:
+        med = float(np.median([mv[k]["mv_median_px"] for k in judged]))
+        share = float(np.median([mv[k]["mv_inlier_share"] for k in judged]))
+    elif not unverified:  # too few frames with a verdict of their own: all their observations together
+        med, share = float(pooled.median()), float((pooled < 2.0).double().mean())
+    else:
+        med, share = 0.0, 1.0
     bad = med > cfg.mv_max_median_px or share < cfg.mv_min_inlier_share
     for r in recs:
         if not r["registered"]:
             continue
-        if bad:  # an inconsistent reconstruction fails every frame of it, judged by its tracks or not
+        if unverified:
+            r.update(registered=False, reason=f"the reconstruction cannot be verified as one: its {len(ok)} frames "
+                                              f"share only {len(pooled)} observations of tracks seen in 3 or more "
+                                              f"of them (< {MV_MIN_OBS}); too little matched in common")
+        elif bad:  # an inconsistent reconstruction fails every frame of it, judged by its tracks or not
             r.update(registered=False, reason=f"the reconstruction is multi-view inconsistent: its frames' tracks "
                                               f"reproject {med:.2f} px (median; > {cfg.mv_max_median_px}) from points "
                                               f"triangulated from the other frames, {100 * share:.0f} % within 2 px "
                                               f"(min {100 * cfg.mv_min_inlier_share:.0f} %)")
-        elif r["frame"] in judged and r["mv_median_px"] > max(cfg.mv_frame_px, 4 * med):
+        elif len(judged) >= 3 and r["frame"] in judged and r["mv_median_px"] > max(cfg.mv_frame_px, 4 * med):
             r.update(registered=False, reason=f"multi-view inconsistent: its tracks reproject "
                                               f"{r['mv_median_px']:.2f} px (median) from points triangulated from "
                                               f"the other frames (> {cfg.mv_frame_px} px and 4x the run's "

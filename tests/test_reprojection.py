@@ -470,6 +470,34 @@ def test_multiview_check_catches_what_pairwise_epipolar_cannot(case):
         frame_quality(est.float(), Ks.float(), pairs, list(pairs), list(range(8)), 0.5, 50), est, Ks, pairs, off))
 
 
+@pytest.mark.parametrize("case", ["exact", "all off", "not joined"])
+def test_multiview_check_of_a_thinly_tracked_reconstruction(case):
+    """Four frames with few 3-view tracks: fewer than 3 frames have the 10 observations a verdict of their own
+    needs, so all their observations are judged together: the exact chain passes, the one whose baselines have
+    wrong lengths fails every frame (before, with fewer than 3 frames judged, nothing was checked and both
+    passed).  Where no track joins three frames at all (each pair's keypoints its own, 0.01-0.02 px apart) the
+    reconstruction cannot be verified, and no frame of it counts as registered."""
+    from ctnerf_lite.ctnerf import MV_MIN_OBS, frame_quality, multiview_check
+
+    _, est, Ks, pairs = _chain([1, 2.0, 0.5] if case == "all off" else [1, 1, 1], n_pts=12, seed=2)
+    if case == "not joined":
+        pairs = {k: (q + 0.01 * k[0], p, c) for k, (q, p, c) in pairs.items()}
+    recs = frame_quality(est.float(), Ks.float(), pairs, list(pairs), list(range(4)), 0.5, 3)
+    assert all(r["registered"] for r in recs) and max(r["sampson_px_median"] for r in recs) < 0.05
+    recs = multiview_check(recs, est, Ks, pairs, get_config("smoke"))
+    obs = [r.get("mv_obs", 0) for r in recs]
+    reg = [r["frame"] for r in recs if r["registered"]]
+    if case == "not joined":
+        assert sum(obs) < MV_MIN_OBS and reg == [], recs
+        assert all(r["reason"].startswith("the reconstruction cannot be verified") for r in recs), recs[0]["reason"]
+        return
+    assert sum(o >= MV_MIN_OBS for o in obs) < 3 and sum(obs) >= MV_MIN_OBS, obs  # the pooled verdict's case
+    if case == "exact":
+        assert reg == [0, 1, 2, 3], [(r["frame"], r["reason"]) for r in recs]
+    else:
+        assert reg == [] and all("reconstruction is multi-view inconsistent" in r["reason"] for r in recs), recs
+
+
 def test_bundle_adjust_stops_once_the_poses_stand_still_at_the_same_minimum():
     """With a Huber threshold far below the noise (an L1-like cost) the relative-gain rule lets the solve run on
     while the poses barely move; the still rule stops it earlier, as near the same minimum as its tolerance says."""

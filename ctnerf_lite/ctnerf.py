@@ -874,7 +874,8 @@ def multiview_residuals(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fra
     A pairwise check (epipolar error) can be passed by poses that are wrong in a way each pair agrees with
     (repetitive texture, a baseline of the wrong length); a point seen by three or more views cannot be placed
     for all of them at once by such poses.  -> {k: {"mv_obs", "mv_median_px", "mv_inlier_share"}} (share within
-    ``inlier_px``; a frame without such observations gets mv_obs 0; with ``keep`` also "residuals" [mv_obs], px).
+    ``inlier_px``; a frame without such observations gets mv_obs 0; "mv_tracked": its observations in such tracks,
+    whether or not the other frames triangulate them; with ``keep`` also "residuals" [mv_obs], px).
     """
     frames = [int(k) for k in frames]
     c2w, Ks = c2w.detach().double(), Ks.double()
@@ -886,12 +887,13 @@ def multiview_residuals(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fra
         mine[tracks.track[tracks.frame == k]] = True
         mine &= views >= min_views
         m = mine[tracks.track]  # observations of the tracks through frame k
+        tracked = int((m & (tracks.frame == k)).sum())  # frame k's observations in them, triangulable or not
         new_id = torch.cumsum(mine.long(), 0) - 1
         sub = Tracks(tracks.frame[m], tracks.uv[m], new_id[tracks.track[m]], int(mine.sum()))
         X, valid = triangulate_tracks(sub, c2w, Ks, [j for j in frames if j != k])
         o = (sub.frame == k) & valid[sub.track]
         n = int(o.sum())
-        rec = {"mv_obs": n}
+        rec = {"mv_obs": n, "mv_tracked": tracked}
         if n:
             uv, z = project(X.double()[sub.track[o]], c2w[k].expand(n, 4, 4), Ks[k].expand(n, 3, 3))
             r = torch.where(z > 0, (uv - sub.uv[o].double()).norm(dim=-1), torch.full_like(z, float("inf")))
@@ -914,12 +916,13 @@ def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
     cfg.mv_max_median_px or the median inlier share is below cfg.mv_min_inlier_share: then no frame counts as
     registered (a wrong reconstruction is reported as failed), not even one with too few observations to be judged
     itself.  With fewer than 3 frames of MV_MIN_OBS such observations each, all their observations are judged
-    together; with fewer than MV_MIN_OBS in all, the reconstruction cannot be verified and fails too (measured on
-    synth_weak with ``--matcher lightglue``: frames 7-9 passed their pairwise checks at 47 deg with 11 such
-    observations, 17 % within 2 px, none of them with 10 of its own; with a LightGlue rung in the retry ladder (tried,
-    not kept), frames 12-14 at 163 deg with 7 observations at 8-21 px).  Otherwise a frame fails alone when its residual
-    exceeds both cfg.mv_frame_px and 4x the reconstruction's median (with at least 3 frames judged); frames with
-    fewer than MV_MIN_OBS such observations keep their pairwise verdict.
+    together (measured on synth_weak with ``--matcher lightglue``: frames 7-9 passed their pairwise checks at 47
+    deg with 11 such observations, none of them with 10 of its own; together they reproject 2.94 px, 18 % within
+    2 px).  Where its frames have fewer than MV_MIN_OBS observations in 3-view tracks at all, triangulable or not,
+    the reconstruction cannot be verified and fails too (with no parallax nothing triangulates, and
+    :func:`chain_warnings` says so instead).  Otherwise a frame fails alone when its residual exceeds both
+    cfg.mv_frame_px and 4x the reconstruction's median (with at least 3 frames judged); frames with fewer than
+    MV_MIN_OBS such observations keep their pairwise verdict.
     recs: :func:`frame_quality` records (updated and returned).
     """
     ok = [r["frame"] for r in recs if r["registered"]]
@@ -932,12 +935,15 @@ def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
     judged = [k for k in ok if mv[k]["mv_obs"] >= MV_MIN_OBS]
     for r in recs:
         r.update(mv.get(r["frame"], {}))
-    unverified = len(pooled) < MV_MIN_OBS
+    tracked = sum(mv[k]["mv_tracked"] for k in ok)
+    unverified = tracked < MV_MIN_OBS  # the frames hardly share a 3-view track at all
     if len(judged) >= 3:
         med = float(np.median([mv[k]["mv_median_px"] for k in judged]))
         share = float(np.median([mv[k]["mv_inlier_share"] for k in judged]))
-    elif not unverified:  # too few frames with a verdict of their own: all their observations together
+    elif len(pooled) >= MV_MIN_OBS:  # too few frames with a verdict of their own: all their observations together
         med, share = float(pooled.median()), float((pooled < 2.0).double().mean())
+    elif not unverified:  # tracked, but nothing to triangulate from (no parallax): chain_warnings says so
+        return recs
     else:
         med, share = 0.0, 1.0
     bad = med > cfg.mv_max_median_px or share < cfg.mv_min_inlier_share
@@ -946,8 +952,8 @@ def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
             continue
         if unverified:
             r.update(registered=False, reason=f"the reconstruction cannot be verified as one: its {len(ok)} frames "
-                                              f"share only {len(pooled)} observations of tracks seen in 3 or more "
-                                              f"of them (< {MV_MIN_OBS}); too little matched in common")
+                                              f"share only {tracked} observations of tracks seen in 3 or more of "
+                                              f"them (< {MV_MIN_OBS}); too little matched in common")
         elif bad:  # an inconsistent reconstruction fails every frame of it, judged by its tracks or not
             r.update(registered=False, reason=f"the reconstruction is multi-view inconsistent: its frames' tracks "
                                               f"reproject {med:.2f} px (median; > {cfg.mv_max_median_px}) from points "

@@ -425,9 +425,10 @@ def test_cli_run_contract(tmp_path, capsys):
     out = tmp_path / "out"
     args = ["run", str(data), "--out", str(out), "--preset", "smoke", "--max-frames", "9"]
     # a 64x48 toy run has too few matches to pass the registration check (tested on its own below); the
-    # contract here is the files, so the check (and the deferral that uses it) is switched off
+    # contract here is the files, so the checks (and the deferral that uses them) are switched off
     args += [f"--set={k}={v}" for k, v in TINY.items()] + ["--set=quality_min_matches=0",
-                                                           "--set=quality_max_sampson_px=1e9", "--set=defer=false"]
+                                                           "--set=quality_max_sampson_px=1e9", "--set=defer=false",
+                                                           "--set=mv_check=false"]
     assert main(args) == 0
     for f in ("transforms.json", "checkpoint.pt", "log.jsonl", "config.json", "metrics.json"):
         assert (out / f).is_file(), f

@@ -11,7 +11,9 @@ Each case runs ``ctnerf-lite run`` as a subprocess (its own wall time and peak R
 when pycolmap is installed (``pip install -e '.[bench]'``), COLMAP on the same images at the same resolution
 with the same intrinsics.  Prints one markdown table (worst case beside the mean) and writes ``suite.csv``
 and ``suite.json`` in ``--out``.  "depth err." is the median over frames of ``depth_err_matched`` after each
-frame's global BA (the field's rendered depth at matched pixels against the exact depth: synthetic cases only).
+frame's global BA (the field's rendered depth at matched pixels against the exact depth: synthetic cases only);
+in brackets the same for the tracks' 3D points at their pixels (``depth_err_points``): where the points are right
+and the rendered depth is not, the field is the limit.
 Results of a case are reused when its command is unchanged (``--fresh`` reruns).  A default is chosen on this
 table, never on one scene.
 
@@ -148,7 +150,8 @@ def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads
     if done.is_file() and not fresh:
         old = json.loads(done.read_text())
         if old.get("command") == row["command"] and (old.get("colmap_registered") is not None or not colmap):
-            return {"depth_err": depth_error(run_dir), **old}
+            return {"depth_err": depth_error(run_dir), "depth_err_points": depth_error(run_dir, "depth_err_points"),
+                    **old}
     if not run_missing:
         return {**row, "status": "not run yet"}
     if run_dir.exists():
@@ -174,6 +177,7 @@ def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads
                    rel_rot=met.get("rel_rot_mean_deg"))
         row["status"] = "ok" if row["exit"] == 0 else f"exit {row['exit']}"
         row["depth_err"] = depth_error(run_dir)
+        row["depth_err_points"] = depth_error(run_dir, "depth_err_points")
         if (row["registered"] or 0) < 3:  # a failed reconstruction has no error to report, only its failure
             row.update(rot_mean_all=row["rot_mean"], rot_mean=None, rot_median=None, trans_rel=None, align_sd=None,
                        rel_rot=None)
@@ -235,14 +239,15 @@ def rescore(c: Case, row: dict, preset: str, out: Path, tag: str = "") -> dict:
     return row
 
 
-def depth_error(run_dir: Path):
+def depth_error(run_dir: Path, key: str = "depth_err_matched"):
     """Median over the frames' global-BA log entries of ``depth_err_matched`` (the field's rendered depth at matched
-    pixels against the ground truth, relative); None without ground-truth depth."""
+    pixels against the ground truth, relative; ``key`` "depth_err_points": the tracks' points' depth at their
+    pixels); None without ground-truth depth."""
     log = run_dir / "log.jsonl"
     if not log.is_file():
         return None
     e = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-    v = [x["depth_err_matched"] for x in e if x.get("stage") == "global" and "depth_err_matched" in x]
+    v = [x[key] for x in e if x.get("stage") == "global" and key in x]
     return float(np.median(v)) if v else None
 
 
@@ -270,9 +275,14 @@ ALIGN_SD_NOTE = 0.1
 """Degrees: below the table, the cases whose camera centres fix the Sim(3) alignment's rotation less firmly."""
 
 
+def _points(r: dict) -> str:
+    """The depth cell's second figure: the tracks' points' depth error beside the field's, where the log has it."""
+    return f" ({_f(r['depth_err_points'], '{:.1%}')})" if r.get("depth_err_points") is not None else ""
+
+
 def table(rows: list) -> str:
     head = ("| case | what | frames | size | registered | rot. mean / median (°) | centre err. | wall | peak RSS "
-            "| depth err. | COLMAP registered | COLMAP rot. mean / median (°) | COLMAP centre err. "
+            "| depth err. (points) | COLMAP registered | COLMAP rot. mean / median (°) | COLMAP centre err. "
             "| ours on COLMAP's frames (°) |")
     lines = [head, "|" + "---|" * 14]
     for r in rows:
@@ -288,7 +298,7 @@ def table(rows: list) -> str:
             f"| {r['case']} | {r['what']} | {r.get('frames')} | {r.get('size')} | {reg} | "
             f"{_f(r.get('rot_mean'))} / {_f(r.get('rot_median'))} | {_f(r.get('trans_rel'), '{:.2%}')} | "
             f"{_f(r.get('wall_s'), '{:.0f} s')} | {_f(r.get('peak_rss_mb'), '{:.0f} MB')} | "
-            f"{_f(r.get('depth_err'), '{:.1%}')} | "
+            f"{_f(r.get('depth_err'), '{:.1%}')}{_points(r)} | "
             f"{'—' if r.get('colmap_registered') is None else str(r['colmap_registered']) + '/' + str(r['frames'])} | "
             f"{_f(r.get('colmap_rot_mean'))} / {_f(r.get('colmap_rot_median'))} | "
             f"{_f(r.get('colmap_trans_rel'), '{:.2%}')} | {_f(r.get('rot_mean_on_colmap_frames'))} |")

@@ -2110,9 +2110,11 @@ class Optimiser:
 
     @torch.no_grad()
     def depth_diagnostic(self, frame: int) -> dict:
-        """Rendered-depth error at matched pixels of ``frame`` (relative, up to the run's scale), when GT depth exists.
+        """Rendered-depth error at matched pixels of ``frame`` (relative, up to the run's scale), when GT depth exists;
+        beside it ``depth_err_points``, the same error of the tracks' 3D points at the frame's track pixels: where the
+        points are right and the rendered depth is not, the field is the limit, not the geometry.
 
-        The run's scale is fixed by comparing medians; a diagnostic only.
+        Each scale is fixed by comparing medians; a diagnostic only (it draws no random numbers).
         """
         if self.gt_depth is None or frame not in self.active:
             return {}
@@ -2127,7 +2129,20 @@ class Optimiser:
         ij = np.clip(np.floor(q.cpu().numpy()).astype(int), 0, [self.W - 1, self.H - 1])
         gt = self.gt_depth[frame][ij[:, 1], ij[:, 0]]
         s = np.median(gt) / max(np.median(z), 1e-9)
-        return {"depth_err_matched": float(np.median(np.abs(z * s - gt) / gt))}
+        out = {"depth_err_matched": float(np.median(np.abs(z * s - gt) / gt))}
+        T = self.tracks
+        if T is not None and T.n and self.points is not None:
+            o = T.frame == frame
+            if o.any():
+                _, zp = project(self.points.detach()[T.track[o]], self.poses([frame] * int(o.sum())),
+                                self.Ks[frame].expand(int(o.sum()), 3, 3))
+                ij = np.clip(np.floor(T.uv[o].cpu().numpy()).astype(int), 0, [self.W - 1, self.H - 1])
+                gp, zp = self.gt_depth[frame][ij[:, 1], ij[:, 0]], zp.cpu().numpy()
+                front = zp > 0
+                if front.any():
+                    s = np.median(gp[front]) / max(np.median(zp[front]), 1e-9)
+                    out["depth_err_points"] = float(np.median(np.abs(zp[front] * s - gp[front]) / gp[front]))
+        return out
 
     # ------------------------------------------------------------------ the stages
     def initialise(self):

@@ -79,6 +79,30 @@ def fitted10(orbit96):
     return base
 
 
+def test_depth_diagnostic_of_the_points(orbit96, fitted10):
+    """The log's depth diagnostic judges the tracks' points apart from the field: points placed at the exact depth of
+    a frame's track pixels give depth_err_points 0 there, at any scale of the run (the error is relative, after a
+    median scale), and depths spread evenly from 10 % short to 10 % long give 5 %; the rendered-depth figure stays
+    beside it."""
+    from ctnerf_lite.ctnerf import backproject
+
+    _, depths, _, _ = orbit96
+    o = fitted10.fork()
+    o.gt_depth = depths[:10]
+    k = o.active[-1]
+    T, P = o.tracks, o.poses().detach()
+    mine = T.frame == k
+    ij = np.floor(T.uv[mine].numpy()).astype(int)
+    z = torch.as_tensor(o.gt_depth[k][ij[:, 1], ij[:, 0]], dtype=torch.float32)  # [M] the exact depth there
+    n = int(mine.sum())
+    for scale, spread, want in ((1.0, 0.0, 0.0), (1.7, 0.0, 0.0), (1.0, 0.1, 0.05)):
+        zz = scale * z * (1 + spread * torch.linspace(-1, 1, n))  # [M]
+        with torch.no_grad():
+            o.points[T.track[mine]] = backproject(T.uv[mine], zz, P[k].expand(n, 4, 4), o.Ks[k].expand(n, 3, 3))
+        d = o.depth_diagnostic(k)
+        assert 0 <= d["depth_err_matched"] < 1 and d["depth_err_points"] == pytest.approx(want, abs=0.01), (scale, d)
+
+
 def test_polish_rounds_reach_a_fixed_point(orbit96, fitted10):
     """The final BA's rounds (noise, points and inliers re-estimated from the last round's poses) stop where one
     more round turns no pose by more than polish_tol_deg; a single round (polish_rounds=1) stops short of it."""

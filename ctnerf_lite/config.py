@@ -241,6 +241,10 @@ class Config:
     link_check: bool = True
     """... and an edge joins them only when its own matches' median epipolar error under the final poses is within
     quality_max_sampson_px: a frame's check pools its edges, so one bent link hides among good ones."""
+    link_contest_px: float = 2.0
+    """... and with link_check, a link that alone joins two parts joins them only when no other link between the
+    same two parts has its matches' median epipolar error above this (px): then nothing confirms the lone one
+    (:func:`ctnerf_lite.ctnerf.contested_links`; 0 = off)."""
     false_match_share: float = 0.3
     """In the final verdict, when at least this share of the verified match sets was dropped as disagreeing with
     the poses (repetitive texture or a symmetric scene) and any frame failed, the frames re-registration placed at
@@ -352,7 +356,7 @@ RANGES = {
     "quality_min_matches": (0, 1 << 24), "link_min_matches": (0, 1 << 24), "false_match_share": (0, 1),
     "quality_max_sampson_px": (0, INF),
     "mv_max_median_px": (0, INF),
-    "mv_min_inlier_share": (0, 1), "mv_frame_px": (0, INF),
+    "mv_min_inlier_share": (0, 1), "link_contest_px": (0, INF), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),
     "warn_min_matches": (0, 1 << 24), "defer_retry_every": (1, 1 << 16), "dense_below": (0, 1 << 24),
     "test_every": (0, 1 << 16),

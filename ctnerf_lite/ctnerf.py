@@ -1413,7 +1413,47 @@ def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_p
     return out
 
 
-def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px: float = 0.0) -> list:
+def contested_links(frames, joins, off: dict) -> dict:
+    """The links that alone join two parts of a reconstruction while another link between the same two parts
+    disagrees with the poses: the bridges of the graph of agreeing links ``joins`` {(a, b): ...} over ``frames``,
+    each with the disagreeing links ``off`` {(a, b): px} that cross it.  -> {bridge: [crossing links]}.
+
+    Two parts that only one match set places against each other are placed by that set alone; where a second set
+    between them disagrees, nothing confirms the first.  Measured on synth_repetitive at seed 604: frames 7-20 and
+    21-29 passed at 12.0 deg (exit 0), 24 deg apart through link 20-21, whose 79 matches on the tiles fit the run's
+    poses at 0.27 px and the true ones at 0.28 px (a plane's two-view ambiguity), while link 20-22 sat at 2.51 px.
+    On the 58 other runs kept from the suite and its held-out seeds, the worst link crossing a lone one sits at
+    1.06 px (lego_orbit: 11-13, 20 matches, against 12-13), hence cfg.link_contest_px 2."""
+    frames = sorted(frames)
+
+    def parts(links):
+        root = {k: k for k in frames}
+
+        def find(k):
+            while root[k] != k:
+                root[k] = root[root[k]]
+                k = root[k]
+            return k
+
+        for a, b in links:
+            root[find(a)] = find(b)
+        return find
+
+    whole = parts(joins)
+    out = {}
+    for e in joins:
+        find = parts([x for x in joins if x != e])
+        if find(e[0]) == find(e[1]):
+            continue  # another path joins its ends: not a bridge
+        crossing = [x for x in off if whole(x[0]) == whole(e[0]) == whole(x[1]) and
+                    {find(x[0]), find(x[1])} == {find(e[0]), find(e[1])}]
+        if crossing:
+            out[e] = sorted(crossing)
+    return out
+
+
+def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px: float = 0.0,
+                    contest_px: float = 0.0) -> list:
     """One reconstruction, not several: the registered frames are split into connected components by the edges
     between them (each record's ``edges``: the match sets that placed it).  The largest component stays (the
     earliest on a tie); a frame of any other fails, since its placement relative to the main one came only
@@ -1428,12 +1468,15 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px:
     is above it does not join parts either: a frame's check pools its edges, so one link that disagrees with the
     poses hides among its good ones (measured on synth_repetitive at seed 504: frames 0-9 and 10-18, each within
     1.1 deg of the truth aligned on itself, 9.3 deg apart through link 9-10, whose 79 matches sit at 0.61 px under
-    the run's poses and 0.17 px under the true ones; frames 9 and 10 passed at 0.37 px).
+    the run's poses and 0.17 px under the true ones; frames 9 and 10 passed at 0.37 px).  And then a link that
+    alone joins two parts does not join them when another link between the same two parts disagrees with the poses
+    by more than ``contest_px`` > 0 (:func:`contested_links`).
     recs: :func:`frame_quality` records (updated and returned)."""
     ok = {r["frame"] for r in recs if r["registered"]}
     root = {k: k for k in ok}
     weak: dict = {}  # (a, b) -> matches of the far, weak links left out
     off: dict = {}  # (a, b) -> median px of the links whose own matches disagree with the poses
+    joins: dict = {}  # (a, b) -> matches (or None) of the links that join parts
 
     def find(k):
         while root[k] != k:
@@ -1453,7 +1496,11 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px:
                 if px is not None and link_max_px > 0 and px > link_max_px:
                     off[key] = px
                     continue
-                root[find(r["frame"])] = find(k)
+                joins[key] = m
+    contested = contested_links(ok, joins, {k: v for k, v in off.items() if v > contest_px}) if contest_px > 0 else {}
+    for a, b in joins:
+        if (a, b) not in contested:
+            root[find(a)] = find(b)
     comps: dict = {}
     for k in sorted(ok):
         comps.setdefault(find(k), []).append(k)
@@ -1474,6 +1521,12 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px:
             why += (f" or by links whose own matches disagree with the poses (median epipolar error > "
                     f"{link_max_px} px: {', '.join(bent)}): the two parts are bent against each other "
                     f"there") if bent else ""
+            lone = [f"{a}-{b}" + (f" ({joins[(a, b)]})" if joins[(a, b)] is not None else "") + " against "
+                    + ", ".join(f"{c}-{d} ({off[(c, d)]:.2f} px)" for c, d in contested[(a, b)])
+                    for a, b in sorted(contested) if (a in part and b in main) or (b in part and a in main)]
+            why += (f" or by a lone link that the other links between the two parts contradict ({'; '.join(lone)}): "
+                    f"on planar or repetitive texture one match set can fit a wrong relative pose as well as the "
+                    f"true one") if lone else ""
             r.update(registered=False, reason=f"not connected to the main reconstruction (frames {_span(main)}) by "
                                               f"matches between registered frames: its part (frames "
                                               f"{_span(part)}) was placed only through frames that failed their "
@@ -1544,6 +1597,12 @@ def link_max_px(cfg) -> float:
     return cfg.quality_max_sampson_px if cfg.link_check else 0.0
 
 
+def link_contest_px(cfg) -> float:
+    """The median epipolar error (px) beyond which a link contests a lone link between the same two parts in the
+    final verdict (:func:`contested_links`): cfg.link_contest_px with cfg.link_check, else 0 (off)."""
+    return cfg.link_contest_px if cfg.link_check else 0.0
+
+
 def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, rejected=(), final: bool = True) -> list:
     """The registration verdict of ``frames``: :func:`frame_quality` on the sparse matches of ``edges``
     (cfg.quality_min_matches, cfg.quality_max_sampson_px), then :func:`connected_check` (far links with fewer than
@@ -1551,8 +1610,8 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     cfg.quality_max_sampson_px, join no parts in the ``final`` verdict only), then :func:`multiview_check` over
     the sparse pairs that were not ``rejected`` (cfg.mv_*).  -> the records."""
     recs = frame_quality(c2w, Ks, sparse, edges, frames, cfg.quality_max_sampson_px, cfg.quality_min_matches)
-    recs = connected_check(recs, cfg.link_min_matches if final else 0,
-                           link_max_px=link_max_px(cfg) if final else 0.0)
+    recs = connected_check(recs, cfg.link_min_matches if final else 0, link_max_px=link_max_px(cfg) if final else 0.0,
+                           contest_px=link_contest_px(cfg) if final else 0.0)
     kept = {k: v for k, v in sparse.items() if k not in set(rejected)}
     return multiview_check(recs, c2w, Ks, kept, cfg)
 
@@ -1561,7 +1620,7 @@ REREGISTERED = "re-registered at the end"  # what :meth:`Optimiser.reregister` w
 
 
 def false_match_check(recs: list, n_edges: int, rejected, share: float, placed_late=(), weak_below: int = 0,
-                      link_max_px: float = 0.0) -> list:
+                      link_max_px: float = 0.0, contest_px: float = 0.0) -> list:
     """Re-registration's placements, where false match sets abound: when ``rejected`` (the verified match sets that
     :meth:`Optimiser.prune_edges` dropped as disagreeing with the poses) is at least ``share`` of them and the
     ``n_edges`` kept, and any frame of ``recs`` failed, the frames of ``placed_late`` (placed at the end by
@@ -1590,7 +1649,7 @@ def false_match_check(recs: list, n_edges: int, rejected, share: float, placed_l
     for r in recs:
         if r["frame"] in late:
             r.update(registered=False, reason=why)
-    return connected_check(recs, weak_below, link_max_px=link_max_px)
+    return connected_check(recs, weak_below, link_max_px=link_max_px, contest_px=contest_px)
 
 
 def quality_from_state(state: dict, Ks, cfg) -> list:
@@ -1612,7 +1671,7 @@ def quality_from_state(state: dict, Ks, cfg) -> list:
               "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
     late = {k for k, v in state.get("init_info", {}).items() if REREGISTERED in (v or "")}
     recs = false_match_check(recs, len(state["edges"]), state.get("rejected", {}), cfg.false_match_share, late,
-                             cfg.link_min_matches, link_max_px(cfg))
+                             cfg.link_min_matches, link_max_px(cfg), link_contest_px(cfg))
     return sorted(recs, key=lambda r: r["frame"])
 
 
@@ -2807,7 +2866,7 @@ class Optimiser:
         if final:
             late = {k for k, v in self.init_info.items() if REREGISTERED in (v or "")}
             recs = false_match_check(recs, len(self.edges), self.rejected, self.cfg.false_match_share, late,
-                                     self.cfg.link_min_matches, link_max_px(self.cfg))
+                                     self.cfg.link_min_matches, link_max_px(self.cfg), link_contest_px(self.cfg))
         for r in recs:
             r["dense_edges"] = [a if b == r["frame"] else b for a, b in sorted(self.densified) if r["frame"] in (a, b)]
             r["rejected_edges"] = [[a if b == r["frame"] else b, px] for (a, b), px in sorted(self.rejected.items())

@@ -986,6 +986,45 @@ def test_a_link_whose_own_matches_disagree_does_not_join_parts(link_check, final
             assert "5-6 (" in recs[k]["reason"] and "[6..9] (4)" in recs[k]["reason"]
 
 
+@pytest.mark.parametrize("cross_px, inside_px, kept", [
+    (2.5, None, [0, 1, 2, 3, 4]),  # a second link between the parts disagrees: the lone link 4-5 joins nothing
+    (1.0, None, list(range(9))),  # off by less than contest_px: it joins nothing itself, and contests nothing
+    (0.3, None, list(range(9))),  # the second link agrees: two links join the parts, nothing is contested
+    (None, 2.5, list(range(9))),  # a disagreeing link inside one part contests nothing
+])
+def test_connected_check_a_contested_lone_link_does_not_join_parts(cross_px, inside_px, kept):
+    """Parts 0-4 and 5-8, each tied within by links to the next two frames, joined by the agreeing link 4-5 alone
+    (79 matches at 0.27 px): when another link between the two parts (3-6) disagrees with the poses, the parts are
+    placed against each other by one match set that nothing confirms, and the smaller fails, naming both links;
+    with contest_px 0 (off) they stay joined."""
+    from ctnerf_lite.ctnerf import connected_check, contested_links
+
+    px = {(a, b): 0.2 for part in (range(5), range(5, 9)) for a in part for b in part if 0 < b - a <= 2}
+    px[(4, 5)] = 0.27
+    if cross_px is not None:
+        px[(3, 6)] = cross_px
+    if inside_px is not None:
+        px[(5, 8)] = inside_px
+
+    def recs():
+        out = []
+        for k in range(9):
+            e = sorted({b if a == k else a for a, b in px if k in (a, b)})
+            out.append({"frame": k, "registered": True, "edges": e,
+                        "edge_matches": [79 if {k, j} == {4, 5} else 40 for j in e],
+                        "edge_sampson_px": [px[(min(k, j), max(k, j))] for j in e]})
+        return out
+
+    got = {r["frame"]: r for r in connected_check(recs(), link_max_px=0.5, contest_px=2.0)}
+    assert [k for k in got if got[k]["registered"]] == kept, {k: got[k].get("reason") for k in got}
+    if cross_px is not None and cross_px > 2.0:
+        assert "lone link that the other links between the two parts contradict (4-5 (79) against 3-6 (2.50 px))" \
+            in got[7]["reason"], got[7]["reason"]
+        joins = {e: None for e, v in px.items() if v <= 0.5}
+        assert contested_links(range(9), joins, {(3, 6): 2.5}) == {(4, 5): [(3, 6)]}
+    assert all(r["registered"] for r in connected_check(recs(), link_max_px=0.5, contest_px=0.0))
+
+
 @pytest.mark.parametrize("matches, joined", [(30, False), (50, True)])
 def test_connected_check_a_far_weak_link_does_not_join_parts(matches, joined):
     """Two chains, frames 0-5 and 10-13, tied only by one link 2-12 (ten frames apart): with fewer verified matches

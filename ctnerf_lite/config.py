@@ -249,6 +249,10 @@ class Config:
     """In the final verdict, when at least this share of the verified match sets was dropped as disagreeing with
     the poses (repetitive texture or a symmetric scene) and any frame failed, the frames re-registration placed at
     the end do not count as registered (:func:`ctnerf_lite.ctnerf.false_match_check`; 0 = never)."""
+    min_parallax_deg: float = 2.0
+    """In the final verdict, the reconstruction cannot be verified, and fails, when its tracks' points are
+    triangulated at a median angle below this (deg) while some of them do have parallax: then no check sees a wrong
+    translation or scale (:func:`ctnerf_lite.ctnerf.parallax_check`; 0 = off)."""
     mv_check: bool = True
     """Beyond the paper: judge the frames that pass the pairwise check again as one reconstruction, by multi-view
     tracks (leave-one-out reprojection; :func:`ctnerf_lite.ctnerf.multiview_check`)."""
@@ -356,7 +360,7 @@ RANGES = {
     "quality_min_matches": (0, 1 << 24), "link_min_matches": (0, 1 << 24), "false_match_share": (0, 1),
     "quality_max_sampson_px": (0, INF),
     "mv_max_median_px": (0, INF),
-    "mv_min_inlier_share": (0, 1), "link_contest_px": (0, INF), "mv_frame_px": (0, INF),
+    "mv_min_inlier_share": (0, 1), "link_contest_px": (0, INF), "min_parallax_deg": (0, 180), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),
     "warn_min_matches": (0, 1 << 24), "defer_retry_every": (1, 1 << 16), "dense_below": (0, 1 << 24),
     "test_every": (0, 1 << 16),

@@ -967,6 +967,42 @@ def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
     return recs
 
 
+def parallax_check(recs: list, c2w, Ks, pairs: dict, min_deg: float) -> list:
+    """Can the reconstruction be verified at all?  The epipolar and multi-view checks see a wrong translation or
+    scale only through parallax: when the tracks over the registered frames are triangulated at a median angle
+    below ``min_deg`` (deg), they pass any such error, so no frame counts as registered.  Where (almost) nothing
+    has parallax (fewer than MV_MIN_OBS tracks at 1 deg or more: identical frames, a pan on a tripod), the
+    positions are left to :func:`chain_warnings`' no-parallax warning instead.
+
+    Measured on a video-like probe (a room orbit at 0.5 deg steps, 30 frames): 30 of 30 passed every check with the
+    chain's scale broken at frames 12-14 (relative rotations 2.4 deg off, COLMAP 0.24 deg), its tracks at a median
+    1.4 deg; on the 59 runs kept from the suite and its held-out seeds the lowest median is 4.6 deg (llff_fern).
+    recs: :func:`frame_quality` records (updated and returned)."""
+    ok = [r["frame"] for r in recs if r["registered"]]
+    if min_deg <= 0 or len(ok) < 3:
+        return recs
+    edges = [k for k in pairs if k[0] in ok and k[1] in ok]
+    T = build_tracks(pairs, edges)
+    if T.n == 0:
+        return recs
+    c2w = torch.nan_to_num(c2w.detach().double())
+    _, valid, angle = triangulate_tracks(T, c2w, torch.as_tensor(np.asarray(Ks)).double(), ok, min_angle_deg=0.0,
+                                         return_angle=True)
+    a = angle[valid].double()
+    if int((a >= 1.0).sum()) < MV_MIN_OBS:
+        return recs
+    med = float(a.median())
+    if med >= min_deg:
+        return recs
+    for r in recs:
+        if r["registered"]:
+            r.update(registered=False, reason=f"the reconstruction cannot be verified: its {len(a)} tracks are "
+                                              f"triangulated at a median angle of {med:.1f} deg (< {min_deg:g}), "
+                                              f"too little parallax for any check to see a wrong translation or "
+                                              f"scale (frames of a video: try --stride to widen the steps)")
+    return recs
+
+
 def huber(r: torch.Tensor, delta: float) -> torch.Tensor:
     """Huber's robust cost of residual norms r (pixels): r^2 / 2 below delta, delta (r - delta / 2) above."""
     return torch.where(r < delta, 0.5 * r**2, delta * (r - 0.5 * delta))
@@ -1608,12 +1644,14 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     (cfg.quality_min_matches, cfg.quality_max_sampson_px), then :func:`connected_check` (far links with fewer than
     cfg.link_min_matches matches, and with cfg.link_check links whose own matches are beyond
     cfg.quality_max_sampson_px, join no parts in the ``final`` verdict only), then :func:`multiview_check` over
-    the sparse pairs that were not ``rejected`` (cfg.mv_*).  -> the records."""
+    the sparse pairs that were not ``rejected`` (cfg.mv_*), and in the ``final`` verdict :func:`parallax_check`
+    (cfg.min_parallax_deg).  -> the records."""
     recs = frame_quality(c2w, Ks, sparse, edges, frames, cfg.quality_max_sampson_px, cfg.quality_min_matches)
     recs = connected_check(recs, cfg.link_min_matches if final else 0, link_max_px=link_max_px(cfg) if final else 0.0,
                            contest_px=link_contest_px(cfg) if final else 0.0)
     kept = {k: v for k, v in sparse.items() if k not in set(rejected)}
-    return multiview_check(recs, c2w, Ks, kept, cfg)
+    recs = multiview_check(recs, c2w, Ks, kept, cfg)
+    return parallax_check(recs, c2w, Ks, kept, cfg.min_parallax_deg) if final else recs
 
 
 REREGISTERED = "re-registered at the end"  # what :meth:`Optimiser.reregister` writes into a frame's init_info

@@ -404,8 +404,8 @@ def test_track_noise_is_the_median_reprojection_error_and_scales_with_the_pixel_
     assert 0.5 * 0.2 < est[0.2] < 1.18 * 0.2 and abs(est[0.4] / est[0.2] - 2) < 0.25, est  # 0.196, 0.416
 
 
-def _chain(scales, n_pts=600, seed=0):
-    """8 cameras 0.3 apart along x looking down +z at points 3-5 deep, each point seen by a run of 3-4
+def _chain(scales, n_pts=600, seed=0, step=0.3):
+    """8 cameras ``step`` (0.3) apart along x looking down +z at points 3-5 deep, each point seen by a run of 3-4
     consecutive frames (as tracks are), matches only between consecutive frames (exact projections).  Camera k's
     centre is rebuilt as C_{k-1} + scales[k-1] (C_k - C_{k-1}): each pair's relative pose keeps its direction,
     so the epipolar geometry of every match stays exact, but with scales != 1 the 3-view points no longer fit
@@ -421,7 +421,7 @@ def _chain(scales, n_pts=600, seed=0):
     last = torch.clamp(first + torch.as_tensor(rng.integers(2, 4, n_pts)), max=n - 1)
     c2w = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
     c2w[:, :3, :3] = so3_exp(torch.tensor(rng.normal(0, 0.02, (n, 3))))
-    c2w[:, 0, 3] = torch.arange(n, dtype=torch.float64) * 0.3
+    c2w[:, 0, 3] = torch.arange(n, dtype=torch.float64) * step
     est = c2w.clone()
     for k in range(1, n):
         est[k, :3, 3] = est[k - 1, :3, 3] + scales[k - 1] * (c2w[k, :3, 3] - c2w[k - 1, :3, 3])
@@ -496,6 +496,22 @@ def test_multiview_check_of_a_thinly_tracked_reconstruction(case):
         assert reg == [0, 1, 2, 3], [(r["frame"], r["reason"]) for r in recs]
     else:
         assert reg == [] and all("reconstruction is multi-view inconsistent" in r["reason"] for r in recs), recs
+
+
+@pytest.mark.parametrize("step, verified", [(0.3, True), (0.05, False), (0.0, True)])
+def test_parallax_check_fails_what_no_check_can_verify(step, verified):
+    """Exact chains: cameras 0.3 apart (tracks at ~9 deg) pass; 0.05 apart (~1.4 deg) the reconstruction cannot be
+    verified, since with so little parallax a wrong scale or translation passes every check, and no frame counts
+    as registered; identical centres (no parallax at all) are left to the no-parallax warning."""
+    from ctnerf_lite.ctnerf import parallax_check
+
+    _, est, Ks, pairs = _chain([1] * 7, n_pts=300, seed=4, step=step)
+    recs = [{"frame": k, "registered": True, "reason": ""} for k in range(8)]
+    out = parallax_check(recs, est, Ks, pairs, 2.0)
+    assert [r["registered"] for r in out] == [verified] * 8, out[0]["reason"]
+    if not verified:
+        assert out[0]["reason"].startswith("the reconstruction cannot be verified: its ") and "< 2)" in out[0]["reason"]
+    assert all(r["registered"] for r in parallax_check([dict(r, registered=True) for r in recs], est, Ks, pairs, 0))
 
 
 def test_bundle_adjust_stops_once_the_poses_stand_still_at_the_same_minimum():

@@ -1449,6 +1449,21 @@ def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_p
     return out
 
 
+def _union_find(nodes, links):
+    """Connected components of the graph (``nodes``, ``links`` [(a, b)]): -> find(k), the root of k's component."""
+    root = {k: k for k in nodes}
+
+    def find(k):
+        while root[k] != k:
+            root[k] = root[root[k]]
+            k = root[k]
+        return k
+
+    for a, b in links:
+        root[find(a)] = find(b)
+    return find
+
+
 def contested_links(frames, joins, off: dict) -> dict:
     """The links that alone join two parts of a reconstruction while another link between the same two parts
     disagrees with the poses: the bridges of the graph of agreeing links ``joins`` {(a, b): ...} over ``frames``,
@@ -1460,25 +1475,10 @@ def contested_links(frames, joins, off: dict) -> dict:
     poses at 0.27 px and the true ones at 0.28 px (a plane's two-view ambiguity), while link 20-22 sat at 2.51 px.
     On the 58 other runs kept from the suite and its held-out seeds, the worst link crossing a lone one sits at
     1.06 px (lego_orbit: 11-13, 20 matches, against 12-13), hence cfg.link_contest_px 2."""
-    frames = sorted(frames)
-
-    def parts(links):
-        root = {k: k for k in frames}
-
-        def find(k):
-            while root[k] != k:
-                root[k] = root[root[k]]
-                k = root[k]
-            return k
-
-        for a, b in links:
-            root[find(a)] = find(b)
-        return find
-
-    whole = parts(joins)
+    whole = _union_find(frames, joins)
     out = {}
     for e in joins:
-        find = parts([x for x in joins if x != e])
+        find = _union_find(frames, [x for x in joins if x != e])
         if find(e[0]) == find(e[1]):
             continue  # another path joins its ends: not a bridge
         crossing = [x for x in off if whole(x[0]) == whole(e[0]) == whole(x[1]) and
@@ -1509,17 +1509,9 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px:
     by more than ``contest_px`` > 0 (:func:`contested_links`).
     recs: :func:`frame_quality` records (updated and returned)."""
     ok = {r["frame"] for r in recs if r["registered"]}
-    root = {k: k for k in ok}
     weak: dict = {}  # (a, b) -> matches of the far, weak links left out
     off: dict = {}  # (a, b) -> median px of the links whose own matches disagree with the poses
     joins: dict = {}  # (a, b) -> matches (or None) of the links that join parts
-
-    def find(k):
-        while root[k] != k:
-            root[k] = root[root[k]]
-            k = root[k]
-        return k
-
     for r in recs:
         counts = r.get("edge_matches") or [None] * len(r.get("edges", []))
         errs = r.get("edge_sampson_px") or [None] * len(r.get("edges", []))
@@ -1534,9 +1526,7 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px:
                     continue
                 joins[key] = m
     contested = contested_links(ok, joins, {k: v for k, v in off.items() if v > contest_px}) if contest_px > 0 else {}
-    for a, b in joins:
-        if (a, b) not in contested:
-            root[find(a)] = find(b)
+    find = _union_find(ok, [e for e in joins if e not in contested])
     comps: dict = {}
     for k in sorted(ok):
         comps.setdefault(find(k), []).append(k)

@@ -148,6 +148,7 @@ def registration_report(scene, res) -> dict:
                            "max_sampson_px": res.cfg.quality_max_sampson_px,
                            "warn_min_matches": res.cfg.warn_min_matches},
             "warnings": res.warnings,
+            **({"keyframes": [scene.names[k] for k in res.keyframes]} if res.keyframes is not None else {}),
             "per_frame": per}
 
 
@@ -163,6 +164,7 @@ def write_outputs(out: Path, scene, res, cfg, metrics=None, report=None):
                     extra={"ctnerf": {"units": "median depth of the first frames = 1", "train": res.train,
                                       "test": res.test, "method": cfg.method, "preset": cfg.preset,
                                       "frames_in": len(scene), "frame_index": keep,
+                                      **({"keyframes": res.keyframes} if res.keyframes is not None else {}),
                                       "unregistered": [scene.names[i] for i in range(len(scene)) if i not in keep]}})
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     write_log(out / "log.jsonl", res.log)
@@ -337,6 +339,9 @@ def cmd_run(a) -> int:
                 f"trajectory extent")
         sd = metrics["align_rot_sd_deg"]
         msg += f"; the centres fix the alignment's rotation to +- {sd:.2f} deg" if sd is not None else ""
+    if res.keyframes is not None:
+        msg += (f"\n{len(res.keyframes)} of {len(res.train)} training frames were keyframes (parallax >= "
+                f"{cfg.keyframe_min_deg:g} deg between them); the frames between were registered on them")
     print(msg)
     if scene.c2w is not None and (metrics["align_rot_sd_deg"] or 0) > max(0.5 * metrics["rot_mean_deg"], 0.1):
         print(f"warning: the registered frames' centres fix the Sim(3) alignment's rotation only to +- "

@@ -216,6 +216,17 @@ class Config:
     """Verified matches an extra edge to frame i-2 or i-3 needs to be used."""
     min_loop_matches: int = 20
     """Verified matches a loop edge (to an older keyframe) needs to be used."""
+    keyframe_min_deg: float = 1.0
+    """Beyond the paper: keyframes by parallax.  A frame joins the chain (tracking, window and global BA) only once its
+    pair with the last keyframe is triangulated at a median angle of at least this (deg,
+    :func:`ctnerf_lite.ctnerf.two_view_parallax`); the frames between are registered after the next keyframe, on
+    both, tracked only, then refined with the rest by global BA and post.  Frames of a video a fraction of a degree
+    apart otherwise chain with too little parallax to fix translation or scale; 0 = every frame is a keyframe."""
+    keyframe_min_overlap: float = 0.5
+    """... a frame becomes a keyframe anyway once the next one would keep fewer than this share of the matches of the
+    first pair after the last keyframe (the overlap runs out: a pan, a fast turn),"""
+    keyframe_max_gap: int = 10
+    """... or once it is this many frames after the last keyframe."""
     edge_max_sampson_px: float = 3.0
     """Beyond the paper: after tracking, drop a new frame's edges (other than to its neighbours in the posed order)
     whose matches' median Sampson error under its pose is above this (px): false match sets (repetitive texture,
@@ -356,7 +367,8 @@ RANGES = {
     "beta_global": (0, 1 << 30), "beta_post": (0, 1 << 30), "lr_field": (1e-9, 1), "lr_pose": (1e-9, 0.1),
     "lr_field_post": (1e-9, 1), "lr_pose_post": (1e-12, 0.1), "c2f_incremental": (0, 1), "c2f_post": (0, 1),
     "lr_pose_track": (1e-9, 0.1), "min_edge_matches": (0, 1 << 24), "min_loop_matches": (0, 1 << 24),
-    "edge_max_sampson_px": (0, INF),
+    "edge_max_sampson_px": (0, INF), "keyframe_min_deg": (0, 180), "keyframe_min_overlap": (0, 1),
+    "keyframe_max_gap": (1, 1 << 16),
     "quality_min_matches": (0, 1 << 24), "link_min_matches": (0, 1 << 24), "false_match_share": (0, 1),
     "quality_max_sampson_px": (0, INF),
     "mv_max_median_px": (0, INF),
@@ -396,12 +408,12 @@ PRESETS: dict[str, Config] = {
 PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", init_loop_deg=0.0,
                       epipolar_weight=0.0, reproj_weight=1.0, bounds="fixed", rot_weight=0.0, tracks=False,
                       ba_weight=0.0, ds_weight=0.0, polish_iters=0, reregister=False, defer=False,
-                      edge_max_sampson_px=0.0)
+                      edge_max_sampson_px=0.0, keyframe_min_deg=0.0)
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
 edges only, tracking from P_{i-1}, the first rotations held at identity (so no loop check of them), no epipolar or
 relative-rotation term, the configured bounds, no tracks / sparse BA / depth supervision / final BA polish, no
-deferral of failed frames, no pruning of edges.  Field-side additions (tri-plane field, distortion loss, matching
-upsampled below 480 px) stay as the preset has them."""
+deferral of failed frames, no pruning of edges, every frame a keyframe.  Field-side additions (tri-plane field,
+distortion loss, matching upsampled below 480 px) stay as the preset has them."""
 
 
 def get_config(name: str = "lite", **overrides) -> Config:

@@ -1196,6 +1196,7 @@ class Result:
     edges: list  # (i, j, n_matches) used by the reprojection loss
     quality: list  # per frame: matches, epipolar residuals, registered (bool), reason (see frame_quality)
     warnings: list = dc_field(default_factory=list)  # chain_warnings of the registered frames
+    keyframes: list | None = None  # the training frames that joined the chain (None: every one; choose_keyframes)
 
     @property
     def registered(self) -> list:
@@ -1264,6 +1265,20 @@ def essential_init(q, p, K: np.ndarray, K2: np.ndarray | None = None):
     if len(X) < 8:
         return None
     return w2c_to_c2w(R, t.ravel()), float(np.median(X[:, 2])), int(m.sum()), X
+
+
+def two_view_parallax(q, p, K: np.ndarray, K2: np.ndarray | None = None):
+    """How much parallax a pair of frames has: the median triangulation angle (deg) of its essential-matrix
+    inliers (:func:`essential_init`), the angle at each point between the rays of the two cameras.  A pan on a
+    tripod or two frames of a video a fraction of a degree apart sit near 0; the suite's sequences at >= 2.
+    -> (angle_deg, inliers) or None where the pair has no two-view solution."""
+    r = essential_init(q, p, K, K2)
+    if r is None:
+        return None
+    c2w, _, n, X = r  # X [M,3] in camera 1's frame, camera 2's centre at c2w[:3, 3]
+    r1, r2 = X, X - c2w[:3, 3]
+    cos = (r1 * r2).sum(1) / (np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1))
+    return float(np.degrees(np.median(np.arccos(np.clip(cos, -1.0, 1.0))))), n
 
 
 def pnp_init(X: np.ndarray, p: np.ndarray, K: np.ndarray, reproj_px: float = 2.0):
@@ -1800,6 +1815,7 @@ class Optimiser:
         self.bounds_note: str | None = None  # a change of the bounds, for the next log entry (check_bounds)
         self._drawn_from = None  # the edge set whose matches are concatenated for drawing (see draw)
         self.active: list = []  # training frames registered so far, in the order they joined
+        self.keyframes: list | None = None  # the training frames that join the chain (choose_keyframes); None: all
         self.deferred: dict = {}  # frame -> why it failed its check (retried later; unregistered if it never passes)
         self.since_retry = 0  # frames registered since the deferred ones were last retried
         self.done_frames = 0  # how many frames of the sequence have been processed
@@ -1816,6 +1832,15 @@ class Optimiser:
             q, p, c = select_sparse(q, p, c, self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed)
             self.pairs[key] = _pair_tensors(q, p, c)
         q, p, c = self.pairs[key]
+        return (q, p, c) if (i, j) == key else (p, q, c)
+
+    def peek_pair(self, i: int, j: int):
+        """:meth:`pair` without keeping it (the choice of keyframes looks at pairs the chain may never use; the
+        matcher's disk cache makes a second look cheap)."""
+        key = (min(i, j), max(i, j))
+        if key in self.pairs:
+            return self.pair(i, j)
+        q, p, c = _pair_tensors(*select_sparse(*self.matcher(*key), self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed))
         return (q, p, c) if (i, j) == key else (p, q, c)
 
     def _sift_on_training_images(self, i: int, j: int):
@@ -1885,30 +1910,36 @@ class Optimiser:
                 if e not in have and len(self.pair(k, i)[0]) >= self.cfg.min_loop_matches:
                     into.append(e)
             return
-        prev = sorted(k for k in self.active if k < i)
+        keys, between = self.keyset, self.is_between(i)
+        prev = sorted(k for k in self.active if k < i and (between or k in keys))  # a keyframe links to keyframes
         if not prev:
             return
-        cands = [prev[-1]]
+        firsts = [prev[-1]]  # the chain's own links: always kept
+        if between:  # a frame between keyframes links to the next one too, and to its previous keyframe
+            firsts += [k for k in sorted(self.active) if k > i and k in keys][:1]
+        last_key = [k for k in prev if k in keys][-1:] if between else []
+        cands = list(firsts)
         if self.cfg.edges in ("near", "loop"):
-            cands += prev[-3:-1][::-1]
+            cands += prev[-3:-1][::-1] + last_key
         if self.cfg.edges == "loop":
             cands += [k for k in prev[:-3] if k % 4 == 0]
-        near = set(prev[-3:])
-        for n, k in enumerate(cands):
+        near = set(prev[-3:]) | set(firsts) | set(last_key)
+        for k in dict.fromkeys(cands):
+            e = (min(k, i), max(k, i))
             q, _, _ = self.pair(k, i)
-            if n == 0 and 0 < len(q) < self.cfg.dense_below and self.densify(k, i):
+            if k in firsts and 0 < len(q) < self.cfg.dense_below and self.densify(k, i):
                 q, _, _ = self.pair(k, i)  # a weak link to the nearest posed frame: dense matches join
-            if (k, i) in have:
+            if e in have:
                 continue
-            if n == 0:
+            if k in firsts:
                 if len(q) == 0:
                     if not self.cfg.defer:
                         warnings.warn(f"frame {i}: no correspondences with frame {k}; it is tracked by the "
                                       f"photometric loss alone", stacklevel=2)
                     continue
-                into.append((k, i))
+                into.append(e)
             elif len(q) >= (self.cfg.min_edge_matches if k in near else self.cfg.min_loop_matches):
-                into.append((k, i))
+                into.append(e)
 
     def relative_rotation(self, a: int, b: int):
         """The relative rotation R_a^T R_b that edge (a, b)'s verified matches give (USAC essential matrix, from
@@ -2231,11 +2262,80 @@ class Optimiser:
                     out["depth_err_points"] = float(np.median(np.abs(zp[front] * s - gp[front]) / gp[front]))
         return out
 
+    # ------------------------------------------------------------------ keyframes (beyond the paper)
+    @property
+    def keys(self) -> list:
+        """The training frames that join the chain, in order (every training frame until chosen)."""
+        return self.train if self.keyframes is None else self.keyframes
+
+    @property
+    def keyset(self) -> set:
+        return set(self.keys)
+
+    def is_between(self, i: int) -> bool:
+        """Is training frame i one between keyframes (registered on them, tracked only)?"""
+        return self.keyframes is not None and i not in self.keyframes and i in self.train
+
+    def choose_keyframes(self) -> list:
+        """Keyframes by parallax (cfg.keyframe_min_deg): from the first training frame, the next keyframe is the
+        first later one whose pair with the last keyframe is triangulated at a median angle of at least
+        cfg.keyframe_min_deg (:func:`two_view_parallax`; a pair with matches but no two-view solution counts as no
+        parallax), or the last before the overlap runs out (cfg.keyframe_min_overlap), or the one
+        cfg.keyframe_max_gap frames on, or the last training frame.  With fewer than N_init + 1 keyframes every
+        frame is one (the parallax check then says what the sequence lacks).  Logged as a 'keyframes' entry.
+        -> the keyframes."""
+        cfg, fr = self.cfg, self.train
+        keys, angles = [fr[0]], {}
+        if cfg.keyframe_min_deg > 0:
+            ref, cand, n = None, None, 1
+            while n < len(fr):
+                k, j = keys[-1], fr[n]
+                q, p, _ = self.peek_pair(k, j)
+                ref = len(q) if ref is None else ref
+                r = two_view_parallax(q.numpy(), p.numpy(), self.Ks_np[k], self.Ks_np[j]) if len(q) >= 8 else None
+                angles[(k, j)] = round(r[0], 2) if r else None
+                kept = len(q) >= max(cfg.keyframe_min_overlap * ref, cfg.defer_min_matches)
+                if not kept and cand is not None:  # the overlap runs out at j: the last frame that kept it
+                    keys.append(cand)
+                    ref, cand = None, None
+                    continue
+                if not kept or (r and r[0] >= cfg.keyframe_min_deg) or j == fr[-1] or j - k >= cfg.keyframe_max_gap:
+                    keys.append(j)
+                    ref, cand = None, None
+                else:
+                    cand = j
+                n += 1
+        else:
+            keys = list(fr)
+        enough = len(keys) >= cfg.n_init + 1
+        self.keyframes = keys if enough and len(keys) < len(fr) else None
+        entry = {"frame": fr[0], "stage": "keyframes", "iterations": 0, "photo": float("nan"),
+                 "reproj": float("nan"), "seconds": 0.0, "keyframes": list(self.keys),
+                 "parallax_deg": [[a, b, v] for (a, b), v in angles.items()]}
+        if not enough:
+            entry["note"] = (f"only {len(keys)} keyframes at {cfg.keyframe_min_deg:g} deg of parallax (< N_init + 1): "
+                             f"every frame is one")
+        self.log.append(entry)
+        return self.keys
+
+    def register_between(self, upto: int):
+        """Register the frames between keyframes that lie before frame ``upto`` and are not yet posed or deferred:
+        each on its neighbours and the keyframes on either side (:meth:`add_edges`), tracked only (the field
+        frozen); global BA and post then refine them with the rest.  One that fails its check is deferred."""
+        for j in [k for k in self.train if k < upto and self.is_between(k)]:
+            if j in self.active or j in self.deferred:
+                continue
+            rec = self.register(j)
+            if rec["registered"]:
+                self.update_tracks(self.active)
+            else:
+                self.defer(j, rec["reason"])
+
     # ------------------------------------------------------------------ the stages
     def initialise(self):
-        """Init on the first N_init training frames: translations (and the field) optimised, rotations fixed."""
+        """Init on the first N_init keyframes: translations (and the field) optimised, rotations fixed."""
         cfg = self.cfg
-        init = self.train[:cfg.n_init]
+        init = self.keys[:cfg.n_init]
         self.active = list(init)
 
         # each frame is placed from an earlier-placed one by their essential matrix: a chain along the sequence
@@ -2434,7 +2534,7 @@ class Optimiser:
 
     def window_stage(self, i: int) -> Stage:
         """Window BA: the last N_window registered poses and the field."""
-        W = self.active[-self.cfg.n_window:]
+        W = [k for k in self.active if k in self.keyset][-self.cfg.n_window:]
         return Stage("window", i, self.cfg.beta_window, W, W, True, self.cfg.lr_pose, alpha=self.alpha_incremental())
 
     def global_stage(self, i: int) -> Stage:
@@ -2458,10 +2558,14 @@ class Optimiser:
         return self.run_stage(self.global_stage(i))
 
     def add_frame(self, i: int):
-        """One incremental step for frame i (a held-out frame is only tracked, not trained on)."""
+        """One incremental step for frame i (a held-out frame is only tracked, not trained on; a frame between
+        keyframes waits for the next keyframe, :meth:`register_between`)."""
         cfg = self.cfg
         if i in self.test:
             self.pose_test_frame(i)
+            self.done_frames = i + 1
+            return
+        if self.is_between(i):
             self.done_frames = i + 1
             return
         rec = self.register(i)
@@ -2475,6 +2579,7 @@ class Optimiser:
                 self.global_ba(i)
             if cfg.polish_each_frame and self.uses_correspondences and cfg.tracks and cfg.polish_iters > 0:
                 self.lm_ba(list(self.active), "lm")
+            self.register_between(i)
             self.since_retry += 1
             if self.deferred and self.since_retry >= cfg.defer_retry_every:
                 self.retry_deferred()
@@ -2830,13 +2935,20 @@ class Optimiser:
         :meth:`add_frame` for each frame, then :meth:`post_optimise`.  ``after_frame()`` runs after init and after
         every frame (checkpoints, progress)."""
         if self.done_frames == 0:
+            if self.keyframes is None:
+                self.choose_keyframes()
             self.initialise()
+            self.register_between(self.done_frames)
+            for i in self.test:  # held-out frames the keyframes of init passed over
+                if i < self.done_frames:
+                    self.pose_test_frame(i)
             if after_frame:
                 after_frame()
         for i in range(self.done_frames, self.N):
             self.add_frame(i)
             if after_frame:
                 after_frame()
+        self.register_between(self.N)  # any left before a keyframe that failed
         self.post_optimise()
 
     # ------------------------------------------------------------------ checkpoints
@@ -2850,7 +2962,7 @@ class Optimiser:
                 "finished": self.finished, "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
                 "bounds": (self.box.center, self.box.radius, self.near, self.far), "box_spacing": self.box.spacing,
                 "box_contract": self.box.contract,
-                "init_info": self.init_info,
+                "init_info": self.init_info, "keyframes": self.keyframes,
                 "config": self.cfg.to_dict()}
 
     def load_state_dict(self, s: dict):
@@ -2866,6 +2978,7 @@ class Optimiser:
         self.done_frames, self.log, self.stage_count = s["done_frames"], list(s["log"]), s["stage_count"]
         self.finished = s["finished"]
         self.init_info = dict(s.get("init_info", {}))
+        self.keyframes = s.get("keyframes")  # (checkpoints before keyframes: every frame was one)
         if "bounds" in s:  # (checkpoints before auto bounds keep the configured ones)
             c, r, self.near, self.far = s["bounds"]
             spacing = s.get("box_spacing", self.spacing(self.init_info.get("bounds", "").startswith("object")))
@@ -2912,7 +3025,7 @@ class Optimiser:
                               names=self.names)
         return Result(c2w, self.field, self.log, list(self.train),
                       list(self.test), self.box, self.near, self.far, self.cfg,
-                      [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], q, warn)
+                      [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], q, warn, self.keyframes)
 
 
 # ------------------------------------------------------------------ the baselines, in the same harness

@@ -531,3 +531,80 @@ def test_bundle_adjust_stops_once_the_poses_stand_still_at_the_same_minimum():
     moved = rotation_error_deg(start.numpy()[:, :3, :3], full.numpy()[:, :3, :3]).max()
     left = rotation_error_deg(early.numpy()[:, :3, :3], full.numpy()[:, :3, :3]).max()
     assert moved > 1.0 and left < 2e-3  # measured 4.4 deg solved, 8e-4 deg short of the full solve
+
+
+def _line_matcher(centres, n_pts=400, seed=0, fov_half=0.6, yaw_deg=0.0, f=120.0, spread=(2.0, 1.5)):
+    """Exact matches between cameras at ``centres`` [N,3] looking down +z, camera k turned k * ``yaw_deg`` about y,
+    at points 3-5 deep: each pair's matches are the points both see within ``fov_half`` (tan of the half field of
+    view)."""
+    from ctnerf_lite.ctnerf import project, so3_exp
+
+    rng = np.random.default_rng(seed)
+    K = torch.tensor([[f, 0, 80], [0, f, 60], [0, 0, 1]], dtype=torch.float64)
+    sx, sy = spread
+    X = torch.tensor(np.concatenate([rng.uniform(-sx, sx + centres[:, 0].max(), (n_pts, 1)),
+                                     rng.uniform(-sy, sy, (n_pts, 1)), rng.uniform(3, 5, (n_pts, 1))], 1))
+    if yaw_deg:  # points all around, at 3-5 from the centre
+        a = rng.uniform(-np.pi, np.pi, n_pts)
+        X[:, 0], X[:, 2] = X[:, 2] * np.sin(a), X[:, 2] * np.cos(a)
+    c2w = torch.eye(4, dtype=torch.float64).repeat(len(centres), 1, 1)
+    c2w[:, :3, 3] = torch.as_tensor(centres, dtype=torch.float64)
+    yaw = torch.zeros(len(centres), 3, dtype=torch.float64)
+    yaw[:, 1] = torch.arange(len(centres)) * np.radians(yaw_deg)
+    c2w[:, :3, :3] = so3_exp(yaw)
+
+    def seen(k):
+        d = (X - c2w[k, :3, 3]) @ c2w[k, :3, :3]  # in camera k
+        return (d[:, 2] > 0) & (d[:, 0].abs() < fov_half * d[:, 2]) & (d[:, 1].abs() < fov_half * d[:, 2])
+
+    def matcher(i, j):
+        s = seen(i) & seen(j)
+        m = int(s.sum())
+        q, _ = project(X[s], c2w[i].expand(m, 4, 4), K.expand(m, 3, 3))
+        p, _ = project(X[s], c2w[j].expand(m, 4, 4), K.expand(m, 3, 3))
+        return q.float().numpy(), p.float().numpy(), np.ones(m, np.float32)
+
+    return K.float().numpy(), matcher
+
+
+@pytest.mark.parametrize("case", ["video", "wide steps", "no parallax", "overlap runs out"])
+def test_choose_keyframes_by_parallax(case):
+    """Keyframes by parallax on exact matches: frames 0.02 apart at 3-5 deep (~0.3 deg a step) become keyframes
+    every 4th or 5th, the first whose angle to the last keyframe reaches 1 deg; frames 0.3 apart are all keyframes (so the
+    run is the chain as before); identical frames end a gap only at keyframe_max_gap; through a long lens, where the overlap
+    with the last keyframe falls below half before the parallax grows, the gap ends at the last frame that kept it."""
+    from ctnerf_lite.ctnerf import Optimiser, two_view_parallax
+
+    n = {"video": 21, "wide steps": 8, "no parallax": 25, "overlap runs out": 12}[case]
+    step = {"video": 0.02, "wide steps": 0.3, "no parallax": 0.0, "overlap runs out": 0.01}[case]
+    centres = np.stack([np.arange(n) * step, np.zeros(n), np.zeros(n)], 1)
+    if case == "overlap runs out":  # a long lens (1.1 deg wide): the view slides off before the parallax grows
+        K, matcher = _line_matcher(centres, n_pts=3000, fov_half=0.01, f=12000.0, spread=(0.06, 0.05))
+    else:
+        K, matcher = _line_matcher(centres)
+    cfg = get_config("smoke", keyframe_min_deg=30.0 if case == "overlap runs out" else 1.0, keyframe_max_gap=10,
+                     defer_min_matches=5)  # (30 deg: only the overlap ends a gap there)
+    opt = Optimiser(np.zeros((n, 8, 8, 3), np.float32), K, cfg, matcher)
+    keys = opt.choose_keyframes()
+    entry = opt.log[-1]
+    assert entry["stage"] == "keyframes" and entry["keyframes"] == keys and not opt.pairs  # nothing kept
+    if case == "video":
+        assert keys[:3] == [0, 4, 8] and keys[-1] == 20 and opt.keyframes == keys, keys  # measured 0 4 8 13 17 20
+        assert all(3 <= b - a <= 5 for a, b in zip(keys[:-2], keys[1:-1])), keys
+        assert opt.is_between(5) and not opt.is_between(4)
+        for a, b, v in entry["parallax_deg"][:-1]:  # each keyframe the first at >= 1 deg, the frames between below
+            assert ((v or 0.0) >= 1.0) == (b in keys), (a, b, v)  # None: no two-view solution (measured: 1 step)
+        q, p, _ = matcher(0, 4)
+        assert abs(two_view_parallax(q, p, K)[0] - 1.15) < 0.1  # 0.08 apart at a median ~4 deep
+    elif case == "wide steps":
+        assert keys == list(range(8)) and opt.keyframes is None and not opt.is_between(3)
+    elif case == "no parallax":
+        assert keys == [0, 10, 20, 24], entry["parallax_deg"]
+    else:  # 0.01 a step (0.14 deg of parallax) with a view 0.08 wide: the overlap with frame 0 falls off
+        counts = [len(matcher(0, j)[0]) for j in range(1, 11)]
+        assert all(a > b for a, b in zip(counts[:-1], counts[1:]))
+        assert keys[1] == 1 + max(k for k in range(10) if counts[k] >= 0.5 * counts[0]) == 4, (counts, entry)
+        assert keys == [0, 4, 8, 11], keys  # each gap ends as the last: the same geometry from each keyframe
+    cfg0 = cfg.replace(keyframe_min_deg=0.0)
+    opt0 = Optimiser(np.zeros((n, 8, 8, 3), np.float32), K, cfg0, matcher)
+    assert opt0.choose_keyframes() == list(range(n)) and opt0.keyframes is None

@@ -999,7 +999,8 @@ def parallax_check(recs: list, c2w, Ks, pairs: dict, min_deg: float) -> list:
             r.update(registered=False, reason=f"the reconstruction cannot be verified: its {len(a)} tracks are "
                                               f"triangulated at a median angle of {med:.1f} deg (< {min_deg:g}), "
                                               f"too little parallax for any check to see a wrong translation or "
-                                              f"scale (frames of a video: try --stride to widen the steps)")
+                                              f"scale (the camera moves too little: with keyframes at a wider "
+                                              f"keyframe_min_deg, or --stride, its steps widen)")
     return recs
 
 

@@ -1123,3 +1123,47 @@ def test_weak_link_gets_dense_matches_once(orbit96):
     off.add_edges(4)
     assert calls == [(3, 4)] and not off.densified and len(off.pair(3, 4)[0]) == 12  # dense_below 0: never
 
+
+
+def test_video_steps_register_on_keyframes_and_resume_exactly():
+    """A video-like orbit (0.5 deg steps, 19 frames at 96x72): frames join the chain as keyframes once they have
+    1 deg of parallax to the last one; the frames between are registered on the keyframes on both sides, every frame
+    gets a pose as close to the truth as the keyframes' (relative rotations, which need no alignment), and a run
+    killed after a keyframe resumes to the same poses (the keyframes are in the checkpoint)."""
+    from ctnerf_lite.ctnerf import relative_rotation_errors_deg
+
+    imgs, _, K, c2w = make_scene("orbit", 19, (96, 72), seed=23, arc_deg=9.0)
+    cfg = get_config("smoke", **TINY, test_every=0)
+    states = []
+    full = run(imgs, K, cfg, _matcher(imgs, cfg), checkpoint_fn=lambda s: states.append(s), progress=False)
+    keys = full.keyframes
+    assert keys is not None and keys[0] == 0 and keys[-1] == 18 and 4 <= len(keys) <= 12, keys
+    between = [k for k in range(19) if k not in keys]
+    entry = next(e for e in full.log if e["stage"] == "keyframes")
+    assert entry["keyframes"] == keys
+    posed = [k for k in range(19) if np.isfinite(full.c2w[k]).all()]
+    assert posed == list(range(19)), posed
+    rel_keys = relative_rotation_errors_deg(full.c2w[keys], c2w[keys]).mean()
+    rel_all = relative_rotation_errors_deg(full.c2w, c2w).mean()
+    assert rel_all < 0.5 and rel_all < 1.5 * rel_keys + 0.05, (rel_all, rel_keys)
+    tracked = {e["frame"] for e in full.log if e["stage"] == "track"}
+    assert set(between) <= tracked and all(r["registered"] for r in full.quality if r["frame"] in between)
+    win = [e for e in full.log if e["stage"] == "window"]
+    assert win and all(e["frame"] in keys for e in win)  # window BA runs at keyframes only
+
+    class Killed(Exception):
+        pass
+
+    saved = []
+
+    def dies_after_the_third_keyframe_after_init(state):
+        saved.append(state)
+        if state["done_frames"] == keys[cfg.n_init + 2] + 1:
+            raise Killed
+
+    with pytest.raises(Killed):
+        run(imgs, K, cfg, _matcher(imgs, cfg), checkpoint_fn=dies_after_the_third_keyframe_after_init, progress=False)
+    state = torch.load(_roundtrip(saved[-1]), weights_only=False)
+    assert state["keyframes"] == keys
+    resumed = run(imgs, K, cfg, _matcher(imgs, cfg), resume_state=state, progress=False)
+    assert np.allclose(resumed.c2w, full.c2w, atol=1e-6) and resumed.keyframes == keys

@@ -570,9 +570,10 @@ def _line_matcher(centres, n_pts=400, seed=0, fov_half=0.6, yaw_deg=0.0, f=120.0
 @pytest.mark.parametrize("case", ["video", "wide steps", "no parallax", "overlap runs out"])
 def test_choose_keyframes_by_parallax(case):
     """Keyframes by parallax on exact matches: frames 0.02 apart at 3-5 deep (~0.3 deg a step) become keyframes
-    every 4th or 5th, the first whose angle to the last keyframe reaches 1 deg; frames 0.3 apart are all keyframes (so the
-    run is the chain as before); identical frames end a gap only at keyframe_max_gap; through a long lens, where the overlap
-    with the last keyframe falls below half before the parallax grows, the gap ends at the last frame that kept it."""
+    every 4th or 5th, the first whose angle to the last keyframe reaches 1 deg; frames 0.3 apart are all keyframes
+    (so the run is the chain as before); identical frames end a gap only at keyframe_max_gap; through a long lens,
+    where the overlap with the last keyframe falls below half before the parallax grows, the gap ends at the last
+    frame that kept it."""
     from ctnerf_lite.ctnerf import Optimiser, two_view_parallax
 
     n = {"video": 21, "wide steps": 8, "no parallax": 25, "overlap runs out": 12}[case]

@@ -217,11 +217,12 @@ class Config:
     min_loop_matches: int = 20
     """Verified matches a loop edge (to an older keyframe) needs to be used."""
     keyframe_min_deg: float = 1.0
-    """Beyond the paper: keyframes by parallax.  A frame joins the chain (tracking, window and global BA) only once its
-    pair with the last keyframe is triangulated at a median angle of at least this (deg,
-    :func:`ctnerf_lite.ctnerf.two_view_parallax`); the frames between are registered after the next keyframe, on
-    both, tracked only, then refined with the rest by global BA and post.  Frames of a video a fraction of a degree
-    apart otherwise chain with too little parallax to fix translation or scale; 0 = every frame is a keyframe."""
+    """Beyond the paper: keyframes by parallax, for a sequence that moves like a video (its median consecutive pair
+    triangulated at less than this, deg; :func:`ctnerf_lite.ctnerf.two_view_parallax`).  A frame then joins the
+    chain (tracking, window and global BA) only once its pair with the last keyframe reaches this angle; the frames
+    between are registered after the next keyframe, on both, tracked only, then refined with the rest by global BA
+    and post.  Frames a fraction of a degree apart otherwise chain with too little parallax to fix translation or
+    scale; 0 = every frame is a keyframe."""
     keyframe_min_overlap: float = 0.5
     """... a frame becomes a keyframe anyway once the next one would keep fewer than this share of the matches of the
     first pair after the last keyframe (the overlap runs out: a pan, a fast turn),"""

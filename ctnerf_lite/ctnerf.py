@@ -2278,41 +2278,56 @@ class Optimiser:
         return self.keyframes is not None and i not in self.keyframes and i in self.train
 
     def choose_keyframes(self) -> list:
-        """Keyframes by parallax (cfg.keyframe_min_deg): from the first training frame, the next keyframe is the
-        first later one whose pair with the last keyframe is triangulated at a median angle of at least
-        cfg.keyframe_min_deg (:func:`two_view_parallax`; a pair with matches but no two-view solution counts as no
-        parallax), or the last before the overlap runs out (cfg.keyframe_min_overlap), or the one
-        cfg.keyframe_max_gap frames on, or the last training frame.  With fewer than N_init + 1 keyframes every
-        frame is one (the parallax check then says what the sequence lacks).  Logged as a 'keyframes' entry.
-        -> the keyframes."""
+        """Keyframes by parallax (cfg.keyframe_min_deg), for a sequence that moves like a video: when the median
+        consecutive pair of training frames is triangulated at less than cfg.keyframe_min_deg
+        (:func:`two_view_parallax`; a pair with matches but no two-view solution counts as no parallax).  Then from
+        the first training frame, the next keyframe is the first later one whose pair with the last keyframe
+        reaches cfg.keyframe_min_deg, or the last before the overlap runs out (cfg.keyframe_min_overlap), or the one
+        cfg.keyframe_max_gap frames on, or the last training frame.  Otherwise, and with fewer than N_init + 1
+        keyframes, every frame is one: a single pair's two-view angle can read low where the pair does have
+        parallax (a small object, whose rotation and translation the essential matrix confuses: synth_smallsteps'
+        2 deg steps read 0.2-0.5 deg in 4 of 39 pairs; made keyframes one by one, its error went 0.71 -> 0.96 deg),
+        and the chain handles a few such steps.  Logged as a 'keyframes' entry.  -> the keyframes."""
         cfg, fr = self.cfg, self.train
-        keys, angles = [fr[0]], {}
+        seen: dict = {}
+
+        def look(k, j):  # -> (matches, median angle or None), once per pair
+            if (k, j) not in seen:
+                q, p, _ = self.peek_pair(k, j)
+                r = two_view_parallax(q.numpy(), p.numpy(), self.Ks_np[k], self.Ks_np[j]) if len(q) >= 8 else None
+                seen[(k, j)] = (len(q), round(r[0], 2) if r else None)
+            return seen[(k, j)]
+
+        keys, video, med, cons, chosen = list(fr), False, None, [], []
         if cfg.keyframe_min_deg > 0:
-            ref, cand, n = None, None, 1
+            cons = [look(a, b) for a, b in zip(fr[:-1], fr[1:])]
+            vals = [v or 0.0 for m, v in cons if m >= cfg.defer_min_matches]
+            med = float(np.median(vals)) if vals else None
+            video = med is not None and med < cfg.keyframe_min_deg
+        if video:
+            keys, ref, cand, n = [fr[0]], None, None, 1
             while n < len(fr):
                 k, j = keys[-1], fr[n]
-                q, p, _ = self.peek_pair(k, j)
-                ref = len(q) if ref is None else ref
-                r = two_view_parallax(q.numpy(), p.numpy(), self.Ks_np[k], self.Ks_np[j]) if len(q) >= 8 else None
-                angles[(k, j)] = round(r[0], 2) if r else None
-                kept = len(q) >= max(cfg.keyframe_min_overlap * ref, cfg.defer_min_matches)
+                m, ang = look(k, j)
+                chosen.append([k, j, ang])
+                ref = m if ref is None else ref
+                kept = m >= max(cfg.keyframe_min_overlap * ref, cfg.defer_min_matches)
                 if not kept and cand is not None:  # the overlap runs out at j: the last frame that kept it
                     keys.append(cand)
                     ref, cand = None, None
                     continue
-                if not kept or (r and r[0] >= cfg.keyframe_min_deg) or j == fr[-1] or j - k >= cfg.keyframe_max_gap:
+                if not kept or (ang or 0.0) >= cfg.keyframe_min_deg or j == fr[-1] or j - k >= cfg.keyframe_max_gap:
                     keys.append(j)
                     ref, cand = None, None
                 else:
                     cand = j
                 n += 1
-        else:
-            keys = list(fr)
         enough = len(keys) >= cfg.n_init + 1
         self.keyframes = keys if enough and len(keys) < len(fr) else None
         entry = {"frame": fr[0], "stage": "keyframes", "iterations": 0, "photo": float("nan"),
                  "reproj": float("nan"), "seconds": 0.0, "keyframes": list(self.keys),
-                 "parallax_deg": [[a, b, v] for (a, b), v in angles.items()]}
+                 "consecutive_parallax_deg": [v for _, v in cons], "consecutive_parallax_deg_median": med,
+                 "parallax_deg": chosen}  # [last keyframe, frame, angle] as the choice went
         if not enough:
             entry["note"] = (f"only {len(keys)} keyframes at {cfg.keyframe_min_deg:g} deg of parallax (< N_init + 1): "
                              f"every frame is one")

@@ -567,18 +567,22 @@ def _line_matcher(centres, n_pts=400, seed=0, fov_half=0.6, yaw_deg=0.0, f=120.0
     return K.float().numpy(), matcher
 
 
-@pytest.mark.parametrize("case", ["video", "wide steps", "no parallax", "overlap runs out"])
+@pytest.mark.parametrize("case", ["video", "wide steps", "a slow stretch", "no parallax", "overlap runs out"])
 def test_choose_keyframes_by_parallax(case):
     """Keyframes by parallax on exact matches: frames 0.02 apart at 3-5 deep (~0.3 deg a step) become keyframes
     every 4th or 5th, the first whose angle to the last keyframe reaches 1 deg; frames 0.3 apart are all keyframes
-    (so the run is the chain as before); identical frames end a gap only at keyframe_max_gap; through a long lens,
-    where the overlap with the last keyframe falls below half before the parallax grows, the gap ends at the last
-    frame that kept it."""
+    (so the run is the chain as before), and so are wide steps with a slow stretch (3 of 10 pairs): only a sequence
+    whose median step lacks parallax is taken as a video; identical frames end a gap only at keyframe_max_gap;
+    through a long lens, where the overlap with the last keyframe falls below half before the parallax grows, the
+    gap ends at the last frame that kept it."""
     from ctnerf_lite.ctnerf import Optimiser, two_view_parallax
 
-    n = {"video": 21, "wide steps": 8, "no parallax": 25, "overlap runs out": 12}[case]
-    step = {"video": 0.02, "wide steps": 0.3, "no parallax": 0.0, "overlap runs out": 0.01}[case]
-    centres = np.stack([np.arange(n) * step, np.zeros(n), np.zeros(n)], 1)
+    n = {"video": 21, "wide steps": 8, "a slow stretch": 11, "no parallax": 25, "overlap runs out": 12}[case]
+    step = {"video": 0.02, "wide steps": 0.3, "a slow stretch": 0.3, "no parallax": 0.0, "overlap runs out": 0.01}[case]
+    steps = np.full(n - 1, step)
+    if case == "a slow stretch":
+        steps[3:6] = 0.01
+    centres = np.stack([np.r_[0, np.cumsum(steps)], np.zeros(n), np.zeros(n)], 1)
     if case == "overlap runs out":  # a long lens (1.1 deg wide): the view slides off before the parallax grows
         K, matcher = _line_matcher(centres, n_pts=3000, fov_half=0.01, f=12000.0, spread=(0.06, 0.05))
     else:
@@ -597,8 +601,11 @@ def test_choose_keyframes_by_parallax(case):
             assert ((v or 0.0) >= 1.0) == (b in keys), (a, b, v)  # None: no two-view solution (measured: 1 step)
         q, p, _ = matcher(0, 4)
         assert abs(two_view_parallax(q, p, K)[0] - 1.15) < 0.1  # 0.08 apart at a median ~4 deep
-    elif case == "wide steps":
-        assert keys == list(range(8)) and opt.keyframes is None and not opt.is_between(3)
+    elif case in ("wide steps", "a slow stretch"):
+        assert keys == list(range(n)) and opt.keyframes is None and not opt.is_between(3)
+        low = [k for k, v in enumerate(entry["consecutive_parallax_deg"]) if (v or 0.0) < 1.0]
+        assert low == ([3, 4, 5] if case == "a slow stretch" else []), entry["consecutive_parallax_deg"]
+        assert entry["consecutive_parallax_deg_median"] > 3 and entry["parallax_deg"] == []
     elif case == "no parallax":
         assert keys == [0, 10, 20, 24], entry["parallax_deg"]
     else:  # 0.01 a step (0.14 deg of parallax) with a view 0.08 wide: the overlap with frame 0 falls off

@@ -1271,7 +1271,8 @@ def essential_init(q, p, K: np.ndarray, K2: np.ndarray | None = None):
 def two_view_parallax(q, p, K: np.ndarray, K2: np.ndarray | None = None):
     """How much parallax a pair of frames has: the median triangulation angle (deg) of its essential-matrix
     inliers (:func:`essential_init`), the angle at each point between the rays of the two cameras.  A pan on a
-    tripod or two frames of a video a fraction of a degree apart sit near 0; the suite's sequences at >= 2.
+    tripod or two frames of a video a fraction of a degree apart sit near 0; the development suite's consecutive
+    pairs at a median of 2.1 deg (synth_smallsteps) and more.
     -> (angle_deg, inliers) or None where the pair has no two-view solution."""
     r = essential_init(q, p, K, K2)
     if r is None:

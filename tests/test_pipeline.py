@@ -57,7 +57,9 @@ def test_smoke_recovers_12_frames(orbit96):
     assert 7 in res.test  # the held-out frame got a pose too
     assert err["rot_deg"][7] <= 1.6
     stages = [e["stage"] for e in res.log]
-    assert stages[0] == "init" and {"track", "window", "global", "post", "polish", "refit", "track_test"} <= set(stages)
+    assert stages[:2] == ["keyframes", "init"], stages[:3]  # the choice first: its 12° steps all keyframes
+    assert res.keyframes is None and res.log[0]["keyframes"] == res.train
+    assert {"track", "window", "global", "post", "polish", "refit", "track_test"} <= set(stages)
     assert stages.index("post") < stages.index("polish") == stages.index("refit") - 1  # then the held-out pose:
     assert res.log[-1]["frame"] == 7 and res.log[-1]["stage"] in ("track_test", "test_time")
     polish = res.log[stages.index("polish")]
@@ -438,6 +440,7 @@ def test_baselines_and_ablations_run(orbit96):
             assert stages == {"barf"}
         if over.get("method") == "cf-nerf":
             assert "window" not in stages and all(e["reproj"] == 0 for e in res.log)
+            assert "keyframes" not in stages  # a photometric baseline matches nothing to choose them by
         if over.get("use_tracking") is False:
             assert "track" not in stages
 

@@ -2952,7 +2952,7 @@ class Optimiser:
         :meth:`add_frame` for each frame, then :meth:`post_optimise`.  ``after_frame()`` runs after init and after
         every frame (checkpoints, progress)."""
         if self.done_frames == 0:
-            if self.keyframes is None and self.uses_correspondences:  # (a photometric baseline matches nothing)
+            if self.keyframes is None and self.uses_correspondences:  # photometric-only runs chain every frame
                 self.choose_keyframes()
             self.initialise()
             self.register_between(self.done_frames)

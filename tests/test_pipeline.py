@@ -440,7 +440,7 @@ def test_baselines_and_ablations_run(orbit96):
             assert stages == {"barf"}
         if over.get("method") == "cf-nerf":
             assert "window" not in stages and all(e["reproj"] == 0 for e in res.log)
-            assert "keyframes" not in stages  # a photometric baseline matches nothing to choose them by
+            assert "keyframes" not in stages  # photometric-only runs chain every frame
         if over.get("use_tracking") is False:
             assert "track" not in stages
 

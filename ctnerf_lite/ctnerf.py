@@ -1830,11 +1830,13 @@ class Optimiser:
         """Matches of frames (i, j) with M_sparse selection; cached in memory (and on disk by the matcher)."""
         key = (min(i, j), max(i, j))
         if key not in self.pairs:
-            q, p, c = self.matcher(*key)
-            q, p, c = select_sparse(q, p, c, self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed)
-            self.pairs[key] = _pair_tensors(q, p, c)
+            self.pairs[key] = self._matched(key)
         q, p, c = self.pairs[key]
         return (q, p, c) if (i, j) == key else (p, q, c)
+
+    def _matched(self, key: tuple):
+        """The matcher's matches of pair ``key`` (i < j) with M_sparse selection, as tensors."""
+        return _pair_tensors(*select_sparse(*self.matcher(*key), self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed))
 
     def peek_pair(self, i: int, j: int):
         """:meth:`pair` without keeping it (the choice of keyframes looks at pairs the chain may never use; the
@@ -1842,7 +1844,7 @@ class Optimiser:
         key = (min(i, j), max(i, j))
         if key in self.pairs:
             return self.pair(i, j)
-        q, p, c = _pair_tensors(*select_sparse(*self.matcher(*key), self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed))
+        q, p, c = self._matched(key)
         return (q, p, c) if (i, j) == key else (p, q, c)
 
     def _sift_on_training_images(self, i: int, j: int):
@@ -2551,7 +2553,8 @@ class Optimiser:
 
     def window_stage(self, i: int) -> Stage:
         """Window BA: the last N_window registered poses and the field."""
-        W = [k for k in self.active if k in self.keyset][-self.cfg.n_window:]
+        keys = self.keyset
+        W = [k for k in self.active if k in keys][-self.cfg.n_window:]
         return Stage("window", i, self.cfg.beta_window, W, W, True, self.cfg.lr_pose, alpha=self.alpha_incremental())
 
     def global_stage(self, i: int) -> Stage:

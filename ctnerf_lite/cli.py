@@ -138,6 +138,23 @@ def load_checkpoint(ck: Path) -> dict:
     return state
 
 
+def rotation_sd_summary(per: list) -> dict:
+    """How firmly the final BA's tracks fix the registered frames' rotations (1-sigma, loosest axis, from the match
+    noise alone; :func:`ctnerf_lite.ctnerf.pose_covariance`): the median and largest over frames, to the frame
+    before and to the gauge frame.  {} when the run had no final BA."""
+    import numpy as np
+
+    reg = [r for r in per if r["registered"] and "rot_sd_deg" in r]
+    rel = [r["rel_rot_sd_deg"] for r in reg if r.get("rel_rot_sd_deg") is not None]
+    if not rel:
+        return {}
+    return {"rotation_sd_deg": {"relative_median": round(float(np.median(rel)), 4),
+                                "relative_max": round(float(max(rel)), 4),
+                                "to_gauge_max": round(float(max(r["rot_sd_deg"] for r in reg)), 4),
+                                "from": "the final BA's covariance under the tracks' match noise: a lower bound "
+                                        "(errors measured on the suite run 2-4x it)"}}
+
+
 def registration_report(scene, res) -> dict:
     """report.json: which frames were registered, and for the others why (frame_quality's records)."""
     per = [{"name": scene.names[r["frame"]], **r} for r in res.quality]
@@ -148,6 +165,7 @@ def registration_report(scene, res) -> dict:
                            "max_sampson_px": res.cfg.quality_max_sampson_px,
                            "warn_min_matches": res.cfg.warn_min_matches},
             "warnings": res.warnings,
+            **rotation_sd_summary(per),
             **({"keyframes": [scene.names[k] for k in res.keyframes]} if res.keyframes is not None else {}),
             "per_frame": per}
 

@@ -1056,6 +1056,45 @@ def projection_jacobians(X: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor):
     return uv, z, J_pose, J_X
 
 
+def _pose_couplings(t: torch.Tensor, var: torch.Tensor):
+    """Pairs (a, b) of observations of one track, each with itself included, both of moving frames (``var`` [O]):
+    where the Schur complement couples two poses.  t [O] track ids -> (pa [P], pb [P]) long."""
+    order = torch.argsort(t, stable=True)
+    a, b = _same_track_pairs(t[order])
+    diag = torch.arange(len(t))
+    pa, pb = order[torch.cat([diag, a, b])], order[torch.cat([diag, b, a])]
+    keep = var[pa] & var[pb]
+    return pa[keep], pb[keep]
+
+
+def _normal_equations(r, front, Jp, Jx, c, var, t, nF: int, nX: int, delta: float):
+    """Gauss-Newton blocks of the Huber reprojection cost (IRLS weights): r [O,2] residuals, front [O] bool, Jp
+    [O,2,6], Jx [O,2,3]; c [O] each observation's pose column (var [O]: not the gauge frame), t [O] its track.
+    -> g_p [nF,6], g_x [nX,3], H_pp [nF,6,6], H_xx [nX,3,3], H_px [O,6,3] (pose of o's frame, o's point)."""
+    n = r.norm(dim=-1)
+    w = torch.where(n < delta, torch.ones_like(n), delta / n) * front  # IRLS weights of the Huber cost [O]
+    Jpw, Jxw = Jp * w[:, None, None], Jx * w[:, None, None]
+    g_p = torch.zeros(nF, 6, dtype=r.dtype).index_add_(0, c[var], (Jpw.transpose(1, 2) @ r[..., None])[var, :, 0])
+    g_x = torch.zeros(nX, 3, dtype=r.dtype).index_add_(0, t, (Jxw.transpose(1, 2) @ r[..., None])[..., 0])
+    H_pp = torch.zeros(nF, 6, 6, dtype=r.dtype).index_add_(0, c[var], (Jpw.transpose(1, 2) @ Jp)[var])
+    H_xx = torch.zeros(nX, 3, 3, dtype=r.dtype).index_add_(0, t, Jxw.transpose(1, 2) @ Jx)
+    return g_p, g_x, H_pp, H_xx, Jpw.transpose(1, 2) @ Jx
+
+
+def _reduced_camera_system(H_pp, H_xx, H_px, lam: float, c, t, pa, pb, nF: int):
+    """The points eliminated (Schur complement; each point's 3x3 block inverted on its own), with Levenberg-
+    Marquardt damping ``lam``.  -> S [6nF,6nF] the reduced camera matrix, Hxi [nX,3,3] the damped points'
+    inverse blocks, Y [O,6,3] = H_px Hxi (for the right-hand side and the points' back-substitution)."""
+    Dp = torch.diag_embed(H_pp.diagonal(dim1=1, dim2=2) * lam + 1e-9)
+    Hxi = torch.linalg.inv(H_xx + torch.diag_embed(H_xx.diagonal(dim1=1, dim2=2) * lam + 1e-9))  # [n,3,3]
+    Y = H_px @ Hxi[t]  # [O,6,3]
+    S = torch.zeros(nF * nF, 6, 6, dtype=H_pp.dtype).index_add_(0, c[pa] * nF + c[pb],
+                                                               -Y[pa] @ H_px[pb].transpose(1, 2))
+    S = S.view(nF, nF, 6, 6)
+    S[range(nF), range(nF)] += H_pp + Dp
+    return S.permute(0, 2, 1, 3).reshape(6 * nF, 6 * nF), Hxi, Y
+
+
 def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch.Tensor, Ks: torch.Tensor,
                   fixed: int, iters: int = 100, delta: float = 1.0, still_deg: float = 0.0, still_steps: int = 3):
     """Classical sparse bundle adjustment, run to convergence: Levenberg-Marquardt on the Huber cost of the
@@ -1082,13 +1121,7 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
         return c2w, X, {"obs": int(len(t)), "tracks": int(len(torch.unique(t))), "frames": int(len(t) > 0),
                         "steps": 0, "cost": [0.0, 0.0], "median_px": [0.0, 0.0], "seconds": 0.0,
                         "stopped": "nothing to solve"}
-    # pairs of observations of one track (including each with itself): where the Schur complement couples poses
-    order = torch.argsort(t, stable=True)
-    a, b = _same_track_pairs(t[order])
-    diag = torch.arange(len(t))
-    pa, pb = order[torch.cat([diag, a, b])], order[torch.cat([diag, b, a])]
-    keep = var[pa] & var[pb]
-    pa, pb = pa[keep], pb[keep]
+    pa, pb = _pose_couplings(t, var)
 
     def residuals(c2w, X):
         uv_hat, z, Jp, Jx = projection_jacobians(X[t], c2w[f], Ks[f])
@@ -1103,24 +1136,11 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
     med0, lam, steps, still, why = float(r.norm(dim=-1).median()), 1e-3, 0, 0, "iterations"
     depth = float((X[t] - c2w[f, :3, 3]).norm(dim=-1).median())  # the points' median distance, for centre shifts
     for _ in range(iters):
-        n = r.norm(dim=-1)
-        w = torch.where(n < delta, torch.ones_like(n), delta / n) * front  # IRLS weights of the Huber cost [O]
-        Jpw, Jxw = Jp * w[:, None, None], Jx * w[:, None, None]
-        g_p = torch.zeros(nF, 6, dtype=X.dtype).index_add_(0, c[var], (Jpw.transpose(1, 2) @ r[..., None])[var, :, 0])
-        g_x = torch.zeros(len(X), 3, dtype=X.dtype).index_add_(0, t, (Jxw.transpose(1, 2) @ r[..., None])[..., 0])
-        H_pp = torch.zeros(nF, 6, 6, dtype=X.dtype).index_add_(0, c[var], (Jpw.transpose(1, 2) @ Jp)[var])
-        H_xx = torch.zeros(len(X), 3, 3, dtype=X.dtype).index_add_(0, t, Jxw.transpose(1, 2) @ Jx)
-        H_px = Jpw.transpose(1, 2) @ Jx  # [O,6,3] the block (pose of o's frame, o's point)
+        g_p, g_x, H_pp, H_xx, H_px = _normal_equations(r, front, Jp, Jx, c, var, t, nF, len(X), delta)
         for tried in range(12):  # damping: raise lambda until a step lowers the cost
-            Dp = torch.diag_embed(H_pp.diagonal(dim1=1, dim2=2) * lam + 1e-9)
-            Hxi = torch.linalg.inv(H_xx + torch.diag_embed(H_xx.diagonal(dim1=1, dim2=2) * lam + 1e-9))  # [n,3,3]
-            Y = H_px @ Hxi[t]  # [O,6,3]
-            S = torch.zeros(nF * nF, 6, 6, dtype=X.dtype).index_add_(0, c[pa] * nF + c[pb],
-                                                                    -Y[pa] @ H_px[pb].transpose(1, 2))
-            S = S.view(nF, nF, 6, 6)
-            S[range(nF), range(nF)] += H_pp + Dp
+            S, Hxi, Y = _reduced_camera_system(H_pp, H_xx, H_px, lam, c, t, pa, pb, nF)
             b = g_p - torch.zeros(nF, 6, dtype=X.dtype).index_add_(0, c[var], (Y @ g_x[t][..., None])[var, :, 0])
-            dp = -torch.linalg.solve(S.permute(0, 2, 1, 3).reshape(6 * nF, 6 * nF), b.reshape(-1)).view(nF, 6)
+            dp = -torch.linalg.solve(S, b.reshape(-1)).view(nF, 6)
             Bdp = torch.zeros(len(X), 3, dtype=X.dtype).index_add_(
                 0, t[var], (H_px[var].transpose(1, 2) @ dp[c[var]][..., None])[..., 0])
             dx = -(Hxi @ (g_x + Bdp)[..., None])[..., 0]
@@ -1148,6 +1168,84 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
             "cost": [round(cost0, 3), round(c0, 3)], "median_px": [round(med0, 4), round(med, 4)],
             "seconds": round(time.perf_counter() - t0, 2), "stopped": why}
     return c2w, X, info
+
+
+def pose_covariance(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch.Tensor, Ks: torch.Tensor,
+                    fixed: int, sigma_px: float, delta: float = 1e9):
+    """How well the observations fix the poses, at a bundle adjustment's minimum: the covariance
+    sigma^2 (J^T W J)^-1 of the pose updates xi = (rho, omega) of :func:`compose_update`, the points eliminated
+    (the same Schur complement :func:`bundle_adjust` solves, undamped), the gauge frame ``fixed`` held.
+
+    The free scale is pinned: its null direction (every centre moving away from the gauge frame's) is given the
+    system's mean curvature.  That direction turns no camera, so no rotation's variance depends on how it is
+    pinned; a direction the data leaves loose for another reason (a pure pan's positions, a thin baseline) stays
+    loose and shows as a large variance.  ``sigma_px``: the noise of one pixel coordinate; W: the Huber cost's
+    IRLS weights at ``delta`` px.  float64.  -> (frames [F] the moving frames, cov [F, F, 6, 6])."""
+    c2w, Ks, X = c2w.detach().double(), Ks.double(), X.detach().double()
+    f, t, uv = tracks.frame[obs], tracks.track[obs], tracks.uv[obs].double()
+    frames = sorted(set(f.tolist()) - {fixed})
+    nF = len(frames)
+    if nF == 0:
+        return frames, torch.zeros(0, 0, 6, 6, dtype=torch.float64)
+    col = torch.full((len(c2w),), -1, dtype=torch.long)
+    col[frames] = torch.arange(nF)
+    c, var = col[f], col[f] >= 0
+    pa, pb = _pose_couplings(t, var)
+    uv_hat, z, Jp, Jx = projection_jacobians(X[t], c2w[f], Ks[f])
+    front = z > 1e-6
+    r = torch.where(front[:, None], uv_hat - uv, torch.zeros_like(uv))
+    _, _, H_pp, H_xx, H_px = _normal_equations(r, front, Jp, Jx, c, var, t, nF, len(X), delta)
+    S, _, _ = _reduced_camera_system(H_pp, H_xx, H_px, 0.0, c, t, pa, pb, nF)
+    R, C = c2w[frames, :3, :3], c2w[frames, :3, 3]
+    scale = torch.zeros(nF, 6, dtype=torch.float64)
+    scale[:, :3] = ((C - c2w[fixed, :3, 3])[:, None, :] @ R)[:, 0]  # rho of the centres moving away: R^T (C - C_g)
+    n = scale.reshape(-1) / scale.norm().clamp_min(1e-12)
+    S = S + S.diagonal().mean() * torch.outer(n, n)
+    cov = sigma_px ** 2 * torch.linalg.inv(S)
+    return frames, cov.view(nF, 6, nF, 6).permute(0, 2, 1, 3)
+
+
+def rotation_sd_deg(frames: list, cov: torch.Tensor, c2w: torch.Tensor, chain: list) -> dict:
+    """Per frame of ``chain`` (sorted frame indices; the gauge frame, not in ``frames``, has no variance): the
+    1-sigma of its rotation along its loosest axis (deg), relative to the gauge frame (``rot_sd_deg``: how far
+    the chain's error can grow from there) and to the frame before it in ``chain`` (``rel_rot_sd_deg``: one
+    link).  The relative rotation R_a^T R_b of updated poses is R_ab exp(omega_b - R_ab^T omega_a), to first
+    order.  frames, cov as :func:`pose_covariance` returns them; c2w [N,4,4].
+    -> {frame: {"rot_sd_deg", "rel_rot_sd_deg" (absent for the first)}}."""
+    c2w = c2w.detach().double()
+    at = {k: i for i, k in enumerate(frames)}
+    zero = torch.zeros(3, 3, dtype=torch.float64)
+
+    def block(a, b):  # the rotations' covariance block (omega_a, omega_b)
+        return cov[at[a], at[b], 3:, 3:] if a in at and b in at else zero
+
+    def sd(M):
+        return round(float(torch.rad2deg(torch.linalg.eigvalsh(M).clamp_min(0).max().sqrt())), 4)
+
+    out = {}
+    for i, b in enumerate(chain):
+        out[int(b)] = {"rot_sd_deg": sd(block(b, b))}
+        if i:
+            a = chain[i - 1]
+            A = -(c2w[a, :3, :3].T @ c2w[b, :3, :3]).T  # d(relative) / d omega_a = -R_ab^T
+            M = A @ block(a, a) @ A.T + block(b, b) + A @ block(a, b) + block(b, a) @ A.T
+            out[int(b)]["rel_rot_sd_deg"] = sd(M)
+    return out
+
+
+def pose_uncertainty(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames: list, fixed: int, cfg) -> dict:
+    """:func:`rotation_sd_deg` of ``frames`` (sorted) under the tracks as the final BA (:meth:`Optimiser.lm_ba`)
+    sees them: triangulated from ``frames`` with its inlier gate, its Huber threshold, the noise of a pixel
+    coordinate estimated from their median reprojection error (:func:`track_noise_px`; a 2-D Gaussian's median
+    radius is 1.177 sigma).  -> {frame: {"rot_sd_deg", "rel_rot_sd_deg"}}, {} when nothing is tracked."""
+    if len(frames) < 2 or tracks.n == 0:
+        return {}
+    sigma = track_noise_px(tracks, c2w, Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
+    max_px = min(max(cfg.polish_inlier_sigma * sigma, 0.5), cfg.track_max_px)
+    X, valid, inl = triangulate_tracks(tracks, c2w, Ks, frames, max_px, cfg.track_min_angle_deg, return_inliers=True)
+    moving, cov = pose_covariance(tracks, valid[tracks.track] & inl, X, c2w, Ks, fixed, sigma / 1.1774,
+                                  max(cfg.polish_huber_sigma * sigma, 0.1))
+    return rotation_sd_deg(moving, cov, c2w, sorted(frames))
 
 
 # =============================================================================================
@@ -2936,6 +3034,9 @@ class Optimiser:
                          round_turn_deg=[round(r["turn"], 4) for r in done],
                          moved_deg_max=round(float(moved.max()), 4), moved_deg_mean=round(float(moved.mean()), 4))
             entry.pop("turn")
+            if name == "polish":  # how well the tracks fix each frame's rotation there (report.json)
+                sd = pose_uncertainty(T, P, self.Ks, sorted(frames), fixed, cfg)
+                entry["rotation_sd_deg"] = [[k, v["rot_sd_deg"], v.get("rel_rot_sd_deg")] for k, v in sd.items()]
         self.log.append(entry)
         self.stage_count += 1
         if self.callback:
@@ -3038,6 +3139,11 @@ class Optimiser:
         c2w = exact_rotations(self.poses().detach().cpu().double().numpy())  # so every export round-trips
         c2w[sorted(self.deferred)] = np.nan  # no pose: never a guess written as if it were one
         q = self.quality(final=True)
+        sd = next((e["rotation_sd_deg"] for e in reversed(self.log) if "rotation_sd_deg" in e), [])
+        sd = {k: (a, b) for k, a, b in sd}
+        for r in q:  # the final BA's covariance: how well the tracks fix this frame's rotation
+            if r["frame"] in sd:
+                r["rot_sd_deg"], r["rel_rot_sd_deg"] = sd[r["frame"]]
         reg = [r["frame"] for r in q if r["registered"]]
         for a, b in zip(reg[:-1], reg[1:]):
             self.pair(a, b)  # consecutive registered frames are judged on their own matches

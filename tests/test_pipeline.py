@@ -786,6 +786,10 @@ def test_unregistrable_frame_is_reported_and_left_out(orbit96, tmp_path, capsys)
     assert "1 of 8 frames could not be registered" in err_txt and "frame_00005" in err_txt
     rep = json.loads((out / "report.json").read_text())
     assert rep["registered"] == 7 and rep["unregistered"][0]["name"] == "frame_00005"
+    per = {r["frame"]: r for r in rep["per_frame"]}  # how firmly the final BA fixes each registered rotation
+    assert "rot_sd_deg" not in per[5] and per[0]["rot_sd_deg"] == 0.0  # not in the BA; the gauge frame
+    assert all(0 < per[k]["rot_sd_deg"] < 1 and 0 < per[k]["rel_rot_sd_deg"] < 1 for k in (1, 2, 3, 4, 6, 7))
+    assert rep["rotation_sd_deg"]["relative_max"] == max(per[k]["rel_rot_sd_deg"] for k in (1, 2, 3, 4, 6, 7))
     tj = json.loads((out / "transforms.json").read_text())
     assert len(tj["frames"]) == 7 and all("frame_00005" not in f["file_path"] for f in tj["frames"])
     assert tj["ctnerf"]["unregistered"] == ["frame_00005"]

@@ -533,6 +533,51 @@ def test_bundle_adjust_stops_once_the_poses_stand_still_at_the_same_minimum():
     assert moved > 1.0 and left < 2e-3  # measured 4.4 deg solved, 8e-4 deg short of the full solve
 
 
+
+def test_pose_covariance_predicts_the_spread_of_bundle_adjustment():
+    """The final BA's covariance against a Monte Carlo reference: the same scene's observations drawn again with
+    noise of 0.5 px, solved each time (least squares), and the spread of the solved rotations measured, relative to
+    the gauge frame and to the frame before; each predicted 1-sigma (loosest axis) within 25 % of the measured.
+    Rescaling the world leaves the rotations' sd as they are (the pinned scale turns no camera); the gauge frame has
+    none."""
+    import cv2
+
+    from ctnerf_lite.ctnerf import Tracks, bundle_adjust, pose_covariance, rotation_sd_deg
+
+    K, X, c2w, f, t, uv = _scene(n_cams=5, n_pts=60, seed=3)
+    Ks, obs, sigma, chain = K.expand(5, 3, 3), torch.ones(len(f), dtype=torch.bool), 0.5, [0, 1, 2, 3, 4]
+    T = Tracks(f, uv.float(), t, len(X))
+    pred = rotation_sd_deg(*pose_covariance(T, obs, X, c2w, Ks, 0, sigma), c2w, chain)
+    big = c2w.clone()
+    big[:, :3, 3] *= 3.0
+    scaled = rotation_sd_deg(*pose_covariance(T, obs, 3.0 * X, big, Ks, 0, sigma), big, chain)
+    assert pred[0] == {"rot_sd_deg": 0.0}
+    for k in chain[1:]:
+        for key in ("rot_sd_deg", "rel_rot_sd_deg"):
+            assert scaled[k][key] == pytest.approx(pred[k][key], rel=1e-3)
+
+    def log_rot(R):
+        return cv2.Rodrigues(np.ascontiguousarray(R))[0].ravel()
+
+    rng = np.random.default_rng(0)
+    g = c2w.numpy()[:, :3, :3]
+    err_abs, err_rel = [], []
+    for _ in range(80):
+        Tn = Tracks(f, (uv + torch.tensor(rng.normal(0, sigma, uv.shape))).float(), t, len(X))
+        o = bundle_adjust(Tn, obs, X, c2w, Ks, fixed=0, delta=1e9)[0].numpy()[:, :3, :3]
+        err_abs.append([log_rot(g[b].T @ o[b]) for b in chain])
+        err_rel.append([log_rot((g[b - 1].T @ g[b]).T @ (o[b - 1].T @ o[b])) for b in chain[1:]])
+    err_abs, err_rel = np.array(err_abs), np.array(err_rel)
+
+    def measured(e):  # [draws, 3] -> the loosest axis' sd, degrees
+        return float(np.degrees(np.sqrt(np.linalg.eigvalsh(np.cov(e.T)).max())))
+
+    for k in chain[1:]:  # measured 0.87 / 0.91, 0.35 / 0.91, 0.43 / 0.43, 0.54 / 0.75 against 0.91 / 0.91, 0.33 /
+        # 0.96, 0.43 / 0.39, 0.53 / 0.72 predicted
+        assert measured(err_abs[:, k]) == pytest.approx(pred[k]["rot_sd_deg"], rel=0.25)
+        assert measured(err_rel[:, k - 1]) == pytest.approx(pred[k]["rel_rot_sd_deg"], rel=0.25)
+
+
 def _line_matcher(centres, n_pts=400, seed=0, fov_half=0.6, yaw_deg=0.0, f=120.0, spread=(2.0, 1.5)):
     """Exact matches between cameras at ``centres`` [N,3] looking down +z, camera k turned k * ``yaw_deg`` about y,
     at points 3-5 deep: each pair's matches are the points both see within ``fov_half`` (tan of the half field of

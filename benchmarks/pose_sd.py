@@ -38,12 +38,13 @@ def calibration(run: Path) -> dict:
     E, G = P.double().numpy()[:, :3, :3], np.asarray(scene.c2w, np.float64)[:, :3, :3]
     links = list(zip(frames[:-1], frames[1:]))
     true = np.array([rotation_error_deg((E[a].T @ E[b])[None], (G[a].T @ G[b])[None])[0] for a, b in links])
-    pred = np.array([sd[b]["rel_rot_sd_deg"] for _, b in links])
-    ratio = true / np.maximum(pred, 1e-12)
-    worst = int(np.argmax(ratio))
-    return {**row, "sd_median": float(np.median(pred)), "sd_max": float(pred.max()),
+    pred = np.array([np.nan if sd[b]["rel_rot_sd_deg"] is None else sd[b]["rel_rot_sd_deg"] for _, b in links])
+    ratio = true / np.maximum(pred, 1e-12)  # nan where the covariance gave no bound (listed apart)
+    worst = int(np.nanargmax(ratio))
+    return {**row, "sd_median": float(np.nanmedian(pred)), "sd_max": float(np.nanmax(pred)),
             "err_median": float(np.median(true)), "err_max": float(true.max()),
-            "ratio_median": float(np.median(ratio)), "ratio_p90": float(np.percentile(ratio, 90)),
+            "ratio_median": float(np.nanmedian(ratio)), "ratio_p90": float(np.nanpercentile(ratio, 90)),
+            "unbounded": [b for (_, b), x in zip(links, pred) if np.isnan(x)],
             "worst": f"{links[worst][0]}-{links[worst][1]}: {true[worst]:.3f} / {pred[worst]:.4f}"}
 
 
@@ -62,7 +63,7 @@ def main():
             continue
         print(f"{r['case']:>20s} {r['frames']:6d} {r['sd_median']:10.4f} / {r['sd_max']:.4f} "
               f"{r['err_median']:10.3f} / {r['err_max']:.3f} {r['ratio_median']:11.1f} / {r['ratio_p90']:.1f}  "
-              f"{r['worst']}", flush=True)
+              f"{r['worst']}{'  no bound: ' + str(r['unbounded']) if r['unbounded'] else ''}", flush=True)
 
 
 if __name__ == "__main__":

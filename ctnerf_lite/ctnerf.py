@@ -1201,25 +1201,34 @@ def pose_covariance(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: tor
     scale[:, :3] = ((C - c2w[fixed, :3, 3])[:, None, :] @ R)[:, 0]  # rho of the centres moving away: R^T (C - C_g)
     n = scale.reshape(-1) / scale.norm().clamp_min(1e-12)
     S = S + S.diagonal().mean() * torch.outer(n, n)
-    cov = sigma_px ** 2 * torch.linalg.inv(S)
+    try:
+        cov = sigma_px ** 2 * torch.linalg.inv(S)
+    except torch.linalg.LinAlgError:  # some pose not fixed at all (no observation constrains it): no verdict
+        cov = torch.full_like(S, float("nan"))
     return frames, cov.view(nF, 6, nF, 6).permute(0, 2, 1, 3)
 
 
-def rotation_sd_deg(frames: list, cov: torch.Tensor, c2w: torch.Tensor, chain: list) -> dict:
-    """Per frame of ``chain`` (sorted frame indices; the gauge frame, not in ``frames``, has no variance): the
-    1-sigma of its rotation along its loosest axis (deg), relative to the gauge frame (``rot_sd_deg``: how far
-    the chain's error can grow from there) and to the frame before it in ``chain`` (``rel_rot_sd_deg``: one
-    link).  The relative rotation R_a^T R_b of updated poses is R_ab exp(omega_b - R_ab^T omega_a), to first
-    order.  frames, cov as :func:`pose_covariance` returns them; c2w [N,4,4].
-    -> {frame: {"rot_sd_deg", "rel_rot_sd_deg" (absent for the first)}}."""
+def rotation_sd_deg(frames: list, cov: torch.Tensor, c2w: torch.Tensor, chain: list, fixed: int) -> dict:
+    """Per frame of ``chain`` (sorted frame indices): the 1-sigma of its rotation along its loosest axis (deg),
+    relative to the gauge frame ``fixed`` (``rot_sd_deg``, 0 for the gauge frame itself: how far the chain's error
+    can grow from there) and to the frame before it in ``chain`` (``rel_rot_sd_deg``: one link).  The relative
+    rotation R_a^T R_b of updated poses is R_ab exp(omega_b - R_ab^T omega_a), to first order.  A frame that
+    nothing observed (not in ``frames``, not the gauge), or a covariance that could not be formed, gives None:
+    no bound, never a zero that reads as certainty.  frames, cov as :func:`pose_covariance` returns them; c2w
+    [N,4,4].  -> {frame: {"rot_sd_deg", "rel_rot_sd_deg" (absent for the first)}}."""
     c2w = c2w.detach().double()
     at = {k: i for i, k in enumerate(frames)}
     zero = torch.zeros(3, 3, dtype=torch.float64)
+    nan = torch.full((3, 3), float("nan"), dtype=torch.float64)
 
     def block(a, b):  # the rotations' covariance block (omega_a, omega_b)
-        return cov[at[a], at[b], 3:, 3:] if a in at and b in at else zero
+        if a == fixed or b == fixed:
+            return zero if (a in at or a == fixed) and (b in at or b == fixed) else nan
+        return cov[at[a], at[b], 3:, 3:] if a in at and b in at else nan
 
     def sd(M):
+        if not torch.isfinite(M).all():
+            return None
         return round(float(torch.rad2deg(torch.linalg.eigvalsh(M).clamp_min(0).max().sqrt())), 4)
 
     out = {}
@@ -1245,7 +1254,7 @@ def pose_uncertainty(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames
     X, valid, inl = triangulate_tracks(tracks, c2w, Ks, frames, max_px, cfg.track_min_angle_deg, return_inliers=True)
     moving, cov = pose_covariance(tracks, valid[tracks.track] & inl, X, c2w, Ks, fixed, sigma / 1.1774,
                                   max(cfg.polish_huber_sigma * sigma, 0.1))
-    return rotation_sd_deg(moving, cov, c2w, sorted(frames))
+    return rotation_sd_deg(moving, cov, c2w, sorted(frames), fixed)
 
 
 # =============================================================================================

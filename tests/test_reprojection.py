@@ -547,11 +547,14 @@ def test_pose_covariance_predicts_the_spread_of_bundle_adjustment():
     K, X, c2w, f, t, uv = _scene(n_cams=5, n_pts=60, seed=3)
     Ks, obs, sigma, chain = K.expand(5, 3, 3), torch.ones(len(f), dtype=torch.bool), 0.5, [0, 1, 2, 3, 4]
     T = Tracks(f, uv.float(), t, len(X))
-    pred = rotation_sd_deg(*pose_covariance(T, obs, X, c2w, Ks, 0, sigma), c2w, chain)
+    pred = rotation_sd_deg(*pose_covariance(T, obs, X, c2w, Ks, 0, sigma), c2w, chain, 0)
     big = c2w.clone()
     big[:, :3, 3] *= 3.0
-    scaled = rotation_sd_deg(*pose_covariance(T, obs, 3.0 * X, big, Ks, 0, sigma), big, chain)
+    scaled = rotation_sd_deg(*pose_covariance(T, obs, 3.0 * X, big, Ks, 0, sigma), big, chain, 0)
     assert pred[0] == {"rot_sd_deg": 0.0}
+    unseen = rotation_sd_deg(*pose_covariance(T, f != 2, X, c2w, Ks, 0, sigma), c2w, chain, 0)  # frame 2: no obs.
+    assert unseen[2] == {"rot_sd_deg": None, "rel_rot_sd_deg": None} and unseen[3]["rel_rot_sd_deg"] is None
+    assert unseen[1] == pytest.approx(pred[1], rel=0.5) and unseen[4]["rel_rot_sd_deg"] > 0  # the others keep one
     for k in chain[1:]:
         for key in ("rot_sd_deg", "rel_rot_sd_deg"):
             assert scaled[k][key] == pytest.approx(pred[k][key], rel=1e-3)

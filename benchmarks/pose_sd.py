@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ctnerf_lite.cli import load_run
+from ctnerf_lite.cli import UsageError, load_run
 from ctnerf_lite.ctnerf import build_tracks, pose_uncertainty, rotation_error_deg
 from ctnerf_lite.evaluation import restore
 
@@ -57,7 +57,11 @@ def main():
     print(f"{'case':>20s} {'frames':>6s} {'sigma med / max (deg)':>22s} {'true med / max (deg)':>21s} "
           f"{'true/sigma med / p90':>21s}  worst link (true / sigma)")
     for run in a.runs:
-        r = calibration(run)
+        try:
+            r = calibration(run)
+        except UsageError as e:  # not finished, or not a run folder: say so and go on with the others
+            print(f"{run.name:>20s}  {e}", flush=True)
+            continue
         if "sd_median" not in r:
             print(f"{r['case']:>20s} {r['frames']:6d}  (fewer than 3 registered frames)", flush=True)
             continue

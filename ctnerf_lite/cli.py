@@ -153,7 +153,7 @@ def rotation_sd_summary(per: list) -> dict:
                                 "to_gauge_max": round(float(max(r["rot_sd_deg"] or 0 for r in reg)), 4),
                                 "unbounded": [r["frame"] for r in reg if r["rot_sd_deg"] is None],
                                 "from": "the final BA's covariance under the tracks' match noise: a lower bound "
-                                        "(on the development suite a link's true error is 2-4x it at the median, "
+                                        "(on the development suite a link's true error is 2-10x it at the median, "
                                         "single links 10x and more)"}}
 
 
@@ -366,7 +366,7 @@ def cmd_run(a) -> int:
         rs = report["rotation_sd_deg"]
         msg += (f"\nthe tracks fix each frame's rotation relative to the one before to +- {rs['relative_median']:.3f} "
                 f"deg (median; largest {rs['relative_max']:.3f}): one sigma of the match noise, a lower bound (on the "
-                f"development suite a link's true error is 2-4x it at the median)")
+                f"development suite a link's true error is 2-10x it at the median)")
     print(msg)
     if scene.c2w is not None and (metrics["align_rot_sd_deg"] or 0) > max(0.5 * metrics["rot_mean_deg"], 0.1):
         print(f"warning: the registered frames' centres fix the Sim(3) alignment's rotation only to +- "

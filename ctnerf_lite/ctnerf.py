@@ -1471,19 +1471,38 @@ def translation_given_rotation(q: np.ndarray, p: np.ndarray, K: np.ndarray, K2: 
         return sampson_px(qt, pt, eye, c2w, Kt, K2t).numpy()
 
     rng = np.random.default_rng(seed)
-    best = None
+    hyp = []  # the 2-point samples' directions [H,3], drawn as one loop would draw them
     for _ in range(iters):
         i, j = rng.choice(len(q), 2, replace=False)
         t = np.cross(A[i], A[j])
-        if np.linalg.norm(t) < 1e-9:
-            continue
-        inl = err(t / np.linalg.norm(t)) < px
-        if best is None or inl.sum() > best.sum():
-            best = inl
-    if best is None or best.sum() < 2:
+        if np.linalg.norm(t) >= 1e-9:
+            hyp.append(t / np.linalg.norm(t))
+    if not hyp:
+        return None
+    inl = _sampson_px_models(qt, pt, R, np.stack(hyp), Kt, K2t) < px  # [H,M]: every sample's inliers at once
+    best = inl[int(np.argmax(inl.sum(1)))]  # the first sample with the most, as a loop keeping the best finds it
+    if best.sum() < 2:
         return None
     t = np.linalg.svd(A[best])[2][-1]
     return t, int((err(t) < px).sum())
+
+
+def _sampson_px_models(q: torch.Tensor, p: torch.Tensor, R: np.ndarray, ts: np.ndarray, K: torch.Tensor,
+                       K2: torch.Tensor) -> np.ndarray:
+    """:func:`sampson_px` of the same matches (q, p [M,2], float64) for many poses of camera 2 at once: camera 1
+    at the identity, camera 2 at [R | t] for each row of ts [H,3] (kornia's F, the points shared by every model).
+    -> [H, M] pixels."""
+    from kornia.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_epipolar_distance
+
+    H = len(ts)
+    c2w = torch.eye(4, dtype=torch.float64).repeat(H, 1, 1)
+    c2w[:, :3, :3], c2w[:, :3, 3] = torch.from_numpy(np.asarray(R, np.float64)), torch.from_numpy(ts)
+    w2 = torch.linalg.inv(c2w)  # world-to-camera of camera 2; camera 1's is the identity
+    eye3, zero = torch.eye(3, dtype=torch.float64).expand(H, 3, 3), torch.zeros(H, 3, 1, dtype=torch.float64)
+    F = fundamental_from_essential(essential_from_Rt(eye3, zero, w2[:, :3, :3], w2[:, :3, 3:]),
+                                   K.expand(H, 3, 3), K2.expand(H, 3, 3))  # [H,3,3]
+    d2 = sampson_epipolar_distance(q[None], p[None], F, squared=True)  # [H, M]
+    return torch.sqrt(d2 + 1e-8).numpy()
 
 
 def init_loop(rels: dict, pairs: dict, Ks: dict, px: float = 1.0):

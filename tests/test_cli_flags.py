@@ -21,7 +21,8 @@ FAST = ["--preset", "smoke", "--set=beta_init=20", "--set=beta_track=3", "--set=
         # a 64x48 toy scene has too few matches for the registration checks (pairwise and multi-view, each
         # tested on its own); the flags are what is tested here
         "--set=quality_min_matches=0", "--set=quality_max_sampson_px=1e9", "--set=defer=false",
-        "--set=mv_check=false"]
+        "--set=mv_check=false",
+        "--set=polish_field_iters=5"]  # the final BA's field refit (100 by default) would be most of the iterations
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from conftest import made_once
 
 from ctnerf_lite.config import get_config
 from ctnerf_lite.ctnerf import (
@@ -28,9 +29,9 @@ from data_tools.synth import make_scene, write_synthetic
 
 
 @pytest.fixture(scope="module")
-def orbit96():
-    """The default 30-frame orbit (~12 deg steps) at 96x72."""
-    return make_scene("orbit", 30, (96, 72))
+def orbit96(tmp_path_factory):
+    """The default 30-frame orbit (~12 deg steps) at 96x72 (rendered once per test session)."""
+    return made_once(tmp_path_factory, "orbit96", lambda: make_scene("orbit", 30, (96, 72)))
 
 
 def _matcher(images, cfg):

@@ -552,6 +552,28 @@ def test_translation_given_rotation_recovers_the_baseline_direction():
     assert translation_given_rotation(q[:4], p[:4], K, K, c2w[:3, :3]) is None
 
 
+@pytest.mark.parametrize("n_poses", [1, 7])
+def test_batched_sampson_equals_one_pose_at_a_time(n_poses):
+    """translation_given_rotation scores all its RANSAC samples at once (kornia's F with the points shared by every
+    model): each row equals :func:`sampson_px` of that one pose, to 1e-9 relative, with two different K."""
+    from ctnerf_lite.ctnerf import _sampson_px_models, sampson_px
+
+    K, X, q, p, c2w, rng = _points_and_view()
+    K2 = K.copy()
+    K2[0, 0] *= 1.2
+    ts = rng.normal(size=(n_poses, 3))
+    ts /= np.linalg.norm(ts, axis=1, keepdims=True)
+    qt, pt = torch.as_tensor(q, dtype=torch.float64), torch.as_tensor(p + rng.normal(0, 2, p.shape))
+    Kt, K2t = torch.as_tensor(K, dtype=torch.float64), torch.as_tensor(K2, dtype=torch.float64)
+    got = _sampson_px_models(qt, pt, c2w[:3, :3], ts, Kt, K2t)  # [H, M]
+    assert got.shape == (n_poses, len(q))
+    for h, t in enumerate(ts):
+        pose = torch.eye(4, dtype=torch.float64)
+        pose[:3, :3], pose[:3, 3] = torch.as_tensor(c2w[:3, :3]), torch.as_tensor(t)
+        ref = sampson_px(qt, pt, torch.eye(4, dtype=torch.float64), pose, Kt, K2t).numpy()
+        np.testing.assert_allclose(got[h], ref, rtol=1e-9, atol=1e-12)
+
+
 def _three_views(seed=0, n=300):
     """Points seen by three cameras a little apart, exact matches with 0.2 px noise: (K, c2w [3,4,4], pairs)."""
     rng = np.random.default_rng(seed)

@@ -268,6 +268,10 @@ def cmd_run(a) -> int:
     from ctnerf_lite.matchers import require
 
     require(cfg.matcher)  # a missing learned matcher is named now, not after the first frames
+    from ctnerf_lite.ctnerf import estimate_background, resolve_background
+
+    bg_auto = cfg.background == "auto"
+    cfg = resolve_background(cfg, scene.images)  # 'auto' decided here, so that --resume compares decided settings
     fingerprint = input_fingerprint(a, scene)
     resume_state = None
     if ck.is_file():
@@ -297,6 +301,10 @@ def cmd_run(a) -> int:
     print(f"{len(scene)} frames at {scene.size[0]}x{scene.size[1]} (matching at {full.size[0]}x{full.size[1]}"
           f"{f' x{up}' if up > 1 else ''}), preset {cfg.preset}, method {cfg.method}; "
           f"poses in the data are used for evaluation only")
+    if bg_auto:
+        print(f"background {cfg.background}: {100 * estimate_background(scene.images)[1]:.0f} % of the images' border "
+              f"pixels are near white ({'composited on white' if cfg.white_bg else 'nothing composited'}; "
+              f"--set background=white|black decides it)")
     if cfg.device == "cpu" and scene.size[0] > 1024:
         print(f"note: training at {scene.size[0]} px wide on a CPU holds {scene.images.nbytes / 2**30:.1f} GiB of "
               f"images; the presets are measured at <= 400 px (--width 400)", file=sys.stderr)

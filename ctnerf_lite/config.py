@@ -65,8 +65,12 @@ class Config:
     resampled into the inner part (1 = never)."""
     batch_rays: int = 512
     """Photometric rays per iteration."""
+    background: str = "auto"
+    """What the rays' residual transmittance is composited on: 'white' (an object on white, as NeRF's Blender
+    scenes), 'black' (nothing added: a dark background, or a scene with none), or 'auto': 'white' where most of the
+    images' border pixels are near white (:func:`estimate_background`), else 'black'; decided once, before the run."""
     white_bg: bool = False
-    """Composite the residual transmittance on white (object-centric data on white)."""
+    """Composite on white: set from ``background`` when a run starts (set ``background``, not this)."""
     # --- correspondences ---------------------------------------------------------------------
     matcher: str = "sift"
     """Correspondence method: 'sift', 'dense' (DIS flow; the checks judge by SIFT), 'lightglue' or 'roma'."""
@@ -383,7 +387,8 @@ RANGES = {
 CHOICES = {"field": ("triplane", "mlp"), "spacing": ("inverse", "log", "auto"), "bounds": ("fixed", "auto"),
            "matcher": ("sift", "dense", "lightglue", "roma"),
            "method": ("ctnerf", "barf", "cf-nerf"), "edges": ("neighbors", "near", "loop"),
-           "track_init": ("previous", "pnp", "best"), "init_rot": ("fixed", "essential"), "device": ("cpu", "cuda")}
+           "track_init": ("previous", "pnp", "best"), "init_rot": ("fixed", "essential"), "device": ("cpu", "cuda"),
+           "background": ("auto", "white", "black")}
 
 
 PRESETS: dict[str, Config] = {
@@ -409,7 +414,7 @@ PRESETS: dict[str, Config] = {
 PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", init_loop_deg=0.0,
                       epipolar_weight=0.0, reproj_weight=1.0, bounds="fixed", rot_weight=0.0, tracks=False,
                       ba_weight=0.0, ds_weight=0.0, polish_iters=0, reregister=False, defer=False,
-                      edge_max_sampson_px=0.0, keyframe_min_deg=0.0)
+                      edge_max_sampson_px=0.0, keyframe_min_deg=0.0, background="black")
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
 edges only, tracking from P_{i-1}, the first rotations held at identity (so no loop check of them), no epipolar or
 relative-rotation term, the configured bounds, no tracks / sparse BA / depth supervision / final BA polish, no

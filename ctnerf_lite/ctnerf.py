@@ -454,6 +454,28 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, dnorm: to
     return {"rgb": out_rgb, "depth": depth, "opacity": acc, "weights": w}
 
 
+def estimate_background(images, border: int = 2, near: float = 0.1, share: float = 0.6) -> tuple[str, float]:
+    """Beyond the paper: is the sequence an object on white?  images [N,H,W,3] in [0,1].  Looks at the outer
+    ``border`` pixels of every image: 'white' when more than ``share`` of them are within ``near`` of white in
+    every channel (composite the residual transmittance on white, as NeRF does for its Blender scenes), else
+    'black' (nothing added: a dark background, or none).  -> (name, the share of border pixels near white)."""
+    a = np.asarray(images)
+    b = int(max(1, min(border, a.shape[1] // 4, a.shape[2] // 4)))
+    ring = np.concatenate([a[:, :b].reshape(-1, 3), a[:, -b:].reshape(-1, 3),
+                           a[:, b:-b, :b].reshape(-1, 3), a[:, b:-b, -b:].reshape(-1, 3)])  # [P,3]
+    white = float((ring.min(-1) >= 1.0 - near).mean()) if len(ring) else 0.0
+    return ("white" if white > share else "black"), white
+
+
+def resolve_background(cfg, images):
+    """cfg with ``background`` decided ('auto' -> :func:`estimate_background` of ``images``) and ``white_bg`` set
+    from it; a config already decided comes back as it is, so a resumed run decides the same."""
+    name = estimate_background(images)[0] if cfg.background == "auto" else cfg.background
+    if name == cfg.background and cfg.white_bg == (name == "white"):
+        return cfg
+    return cfg.replace(background=name, white_bg=name == "white")
+
+
 def contract(y: torch.Tensor, inner: float = 0.75) -> torch.Tensor:
     """mip-NeRF 360's scene contraction in its L-infinity form (as grid fields use it), on box-normalised points
     y [..., 3]: the box |y| <= 1 maps to the inner ``inner`` of the cube, a point at n > 1 box radii to
@@ -3237,6 +3259,7 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
     """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    cfg = resolve_background(cfg, images)
     n = len(images)
     train, _ = split_frames(n, cfg.test_every)
     if len(train) < cfg.n_init + 1:

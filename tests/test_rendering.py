@@ -207,6 +207,39 @@ def test_volume_rendering_of_a_slab_is_analytic():
     # the metric length of a non-unit direction scales the optical thickness
     out2 = composite(sigma, rgb, t, torch.full((1,), 2.0, dtype=torch.float64))
     assert float(out2["opacity"]) == pytest.approx(1 - math.exp(-2 * sig * L), abs=2e-4)
+    # on white the residual transmittance shows as white: rgb * op + (1 - op)
+    out3 = composite(sigma, rgb, t, torch.ones(1, dtype=torch.float64), white_bg=True)
+    assert torch.allclose(out3["rgb"][0], torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64) * op + (1 - op),
+                          atol=2e-4)
+
+
+@pytest.mark.parametrize("scene, expected", [("object on white", "white"), ("object on black", "black"),
+                                             ("room", "black"), ("white object on black", "black")])
+def test_background_is_estimated_from_the_image_borders(scene, expected):
+    """'auto' composites on white only where most border pixels are near white (an object on white); a dark
+    background, a textured room, and a white object filling the middle of a black frame are 'black'.  An explicit
+    choice is kept, and a decided config comes back unchanged (a resumed run decides the same)."""
+    from ctnerf_lite.ctnerf import estimate_background, resolve_background
+    from data_tools.synth import make_scene
+
+    rng = np.random.default_rng(0)
+    imgs = np.zeros((4, 48, 64, 3))
+    if scene == "room":
+        imgs = make_scene("orbit", 4, (64, 48), ss=1)[0]
+    else:
+        imgs[:] = 1.0 if scene == "object on white" else 0.0
+        imgs[:, 8:40, 12:52] = 1.0 if scene == "white object on black" else rng.uniform(0, 0.8, (4, 32, 40, 3))
+        imgs += rng.normal(0, 0.01, imgs.shape)  # sensor noise: near white, not exactly 1
+        imgs = imgs.clip(0, 1)
+    name, share = estimate_background(imgs)
+    assert name == expected, (name, share)
+    assert (share > 0.95) if expected == "white" else (share < 0.05)
+    cfg = resolve_background(get_config("smoke"), imgs)
+    assert (cfg.background, cfg.white_bg) == (expected, expected == "white")
+    assert resolve_background(cfg, imgs) is cfg
+    for chosen in ("white", "black"):
+        c = resolve_background(get_config("smoke", background=chosen), imgs)
+        assert (c.background, c.white_bg) == (chosen, chosen == "white")
 
 
 def test_distortion_loss_matches_brute_force():

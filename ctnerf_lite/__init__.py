@@ -23,6 +23,7 @@ from .ctnerf import (
     distortion_loss,
     draw_correspondences,
     epipolar_error,
+    estimate_background,
     fit_field,
     make_field,
     make_optimiser,
@@ -64,6 +65,6 @@ __all__ = [
     "pixel_rays", "pose_errors", "positional_encoding", "project", "psnr", "render_image", "render_rays",
     "reproject", "reprojection_error", "reprojection_loss", "rotation_error_deg", "run", "sample_depths",
     "se3_exp", "select_sparse", "epipolar_error", "sampson_px", "object_bounds",
-    "centre_given_rotation", "bounds_from_depth", "split_frames", "so3_exp", "so3_log", "ssim",
+    "centre_given_rotation", "bounds_from_depth", "estimate_background", "split_frames", "so3_exp", "so3_log", "ssim",
     "MatcherUnavailable", "cached_match", "match",
 ]

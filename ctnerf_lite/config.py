@@ -269,6 +269,11 @@ class Config:
     """In the final verdict, the reconstruction cannot be verified, and fails, when its tracks' points are
     triangulated at a median angle below this (deg) while some of them do have parallax: then no check sees a wrong
     translation or scale (:func:`ctnerf_lite.ctnerf.parallax_check`; 0 = off)."""
+    scale_min_tracks: int = 3
+    """In the final verdict, a registered frame that fewer than this many tracks span (seen both before and after it;
+    the tracks of the optimisation's edges, triangulated within track_max_px) splits the reconstruction into parts
+    whose relative scale nothing fixes; only the longest part counts as registered
+    (:func:`ctnerf_lite.ctnerf.scale_check`; 0 = off)."""
     mv_check: bool = True
     """Beyond the paper: judge the frames that pass the pairwise check again as one reconstruction, by multi-view
     tracks (leave-one-out reprojection; :func:`ctnerf_lite.ctnerf.multiview_check`)."""
@@ -361,6 +366,7 @@ RANGES = {
     "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
     "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "ds_angle_deg": (1e-6, 180),
     "track_max_px": (1e-3, INF), "polish_iters": (0, 1 << 20), "polish_field_iters": (0, 1 << 30),
+    "scale_min_tracks": (0, 1 << 30),
     "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_still_deg": (0, INF),
     "polish_still_steps": (1, 1 << 20), "polish_max_sampson_px": (0, INF),
     "polish_huber_sigma": (1e-3, INF), "polish_inlier_sigma": (1e-3, INF),

@@ -989,6 +989,54 @@ def multiview_check(recs: list, c2w, Ks, pairs: dict, cfg) -> list:
     return recs
 
 
+def tracks_across(tracks: Tracks, use: torch.Tensor, frames: list) -> dict:
+    """For each inner frame j of ``frames`` (sorted), how many tracks have an observation (of those in ``use`` [O]
+    bool) in a frame of ``frames`` before j and one after it.  -> {j: count}."""
+    f = sorted(int(k) for k in frames)
+    use = use & torch.isin(tracks.frame, torch.as_tensor(f, dtype=torch.long))
+    fr, t = tracks.frame[use].numpy(), tracks.track[use].numpy()
+    lo, hi = np.full(tracks.n, np.iinfo(np.int64).max), np.full(tracks.n, -1)
+    np.minimum.at(lo, t, fr)
+    np.maximum.at(hi, t, fr)
+    return {j: int(((lo < j) & (hi > j)).sum()) for j in f[1:-1]}
+
+
+def scale_check(recs: list, c2w, Ks, pairs: dict, edges: list, min_tracks: int, max_px: float = 3.0) -> list:
+    """Is the reconstruction one scale?  Where fewer than ``min_tracks`` tracks are seen both before and after a
+    registered frame j, every point lies on one side of it: the frames before and after j share camera j alone, and
+    a shared camera fixes rotation and position but not scale, so the two sides can differ in scale by any factor
+    without any match, epipolar or multi-view residual seeing it.  The tracks are those of the optimisation's
+    ``edges``, triangulated from the registered frames (observations within ``max_px``).  The longest stretch between
+    such frames stays registered (the earlier one on a tie), the other frames do not.  Measured on the held-out
+    synth_light at seed 808 (exposure falling along a free path): 30 of 30 passed every other check at 10.5 deg,
+    each side right to 0.02 deg a step but the steps after frame 17 at 0.37 of their true length; no track spans
+    frame 17, while on every other run kept from the suite and its held-out seeds at least 10 span every frame.
+    recs: :func:`frame_quality` records (updated and returned)."""
+    ok = sorted(r["frame"] for r in recs if r["registered"])
+    if min_tracks <= 0 or len(ok) < 3:
+        return recs
+    T = build_tracks(pairs, [e for e in edges if e[0] in ok and e[1] in ok])
+    if T.n == 0:
+        return recs
+    _, valid, inl = triangulate_tracks(T, torch.nan_to_num(c2w.detach().double()), torch.as_tensor(np.asarray(Ks)),
+                                       ok, max_px, min_angle_deg=0.0, return_inliers=True)
+    cuts = [j for j, n in tracks_across(T, valid[T.track] & inl, ok).items() if n < min_tracks]
+    if not cuts:
+        return recs
+    bounds = [ok[0]] + cuts + [ok[-1]]
+    parts = [[k for k in ok if a <= k <= b] for a, b in zip(bounds[:-1], bounds[1:])]
+    main = parts[max(range(len(parts)), key=lambda i: (len(parts[i]), -i))]
+    for r in recs:
+        k = r["frame"]
+        if r["registered"] and k not in main:
+            j = main[-1] if k > main[-1] else main[0]  # the main stretch's end on k's side
+            r.update(registered=False, reason=f"not tied in scale to the main reconstruction (frames {_span(main)}): "
+                                              f"fewer than {min_tracks} tracks are seen both before and after frame "
+                                              f"{j}, so the frames on either side of it can differ in scale by any "
+                                              f"factor (--set scale_min_tracks=0 keeps them)")
+    return recs
+
+
 def parallax_check(recs: list, c2w, Ks, pairs: dict, min_deg: float) -> list:
     """Can the reconstruction be verified at all?  The epipolar and multi-view checks see a wrong translation or
     scale only through parallax: when the tracks over the registered frames are triangulated at a median angle
@@ -1806,7 +1854,10 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
                            contest_px=link_contest_px(cfg) if final else 0.0)
     kept = {k: v for k, v in sparse.items() if k not in set(rejected)}
     recs = multiview_check(recs, c2w, Ks, kept, cfg)
-    return parallax_check(recs, c2w, Ks, kept, cfg.min_parallax_deg) if final else recs
+    if not final:
+        return recs
+    recs = parallax_check(recs, c2w, Ks, kept, cfg.min_parallax_deg)
+    return scale_check(recs, c2w, Ks, kept, edges, cfg.scale_min_tracks, cfg.track_max_px)
 
 
 REREGISTERED = "re-registered at the end"  # what :meth:`Optimiser.reregister` writes into a frame's init_info

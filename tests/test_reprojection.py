@@ -404,12 +404,13 @@ def test_track_noise_is_the_median_reprojection_error_and_scales_with_the_pixel_
     assert 0.5 * 0.2 < est[0.2] < 1.18 * 0.2 and abs(est[0.4] / est[0.2] - 2) < 0.25, est  # 0.196, 0.416
 
 
-def _chain(scales, n_pts=600, seed=0, step=0.3):
+def _chain(scales, n_pts=600, seed=0, step=0.3, cut=None):
     """8 cameras ``step`` (0.3) apart along x looking down +z at points 3-5 deep, each point seen by a run of 3-4
     consecutive frames (as tracks are), matches only between consecutive frames (exact projections).  Camera k's
     centre is rebuilt as C_{k-1} + scales[k-1] (C_k - C_{k-1}): each pair's relative pose keeps its direction,
     so the epipolar geometry of every match stays exact, but with scales != 1 the 3-view points no longer fit
-    (the 'consistent but wrong' reconstruction).  -> (true c2w, estimated c2w, Ks, pairs)."""
+    (the 'consistent but wrong' reconstruction).  With ``cut`` = j no point is seen both before and after frame j.
+    -> (true c2w, estimated c2w, Ks, pairs)."""
     from ctnerf_lite.ctnerf import project, so3_exp
 
     n = len(scales) + 1
@@ -419,6 +420,8 @@ def _chain(scales, n_pts=600, seed=0, step=0.3):
                                      rng.uniform(3, 5, (n_pts, 1))], 1))
     first = torch.as_tensor(rng.integers(0, n - 2, n_pts))  # the run of frames that sees each point
     last = torch.clamp(first + torch.as_tensor(rng.integers(2, 4, n_pts)), max=n - 1)
+    if cut is not None:
+        last = torch.where((first < cut) & (last > cut), torch.full_like(last, cut), last)
     c2w = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
     c2w[:, :3, :3] = so3_exp(torch.tensor(rng.normal(0, 0.02, (n, 3))))
     c2w[:, 0, 3] = torch.arange(n, dtype=torch.float64) * step
@@ -512,6 +515,31 @@ def test_parallax_check_fails_what_no_check_can_verify(step, verified):
     if not verified:
         assert out[0]["reason"].startswith("the reconstruction cannot be verified: its ") and "< 2)" in out[0]["reason"]
     assert all(r["registered"] for r in parallax_check([dict(r, registered=True) for r in recs], est, Ks, pairs, 0))
+
+
+@pytest.mark.parametrize("cut", [None, 4, 2])
+def test_scale_check_splits_where_no_track_spans_a_frame(cut):
+    """A chain whose points never span frame ``cut``, and whose steps after it are 0.37 of their length (as the
+    held-out synth_light at seed 808 came out): every pair's epipolar geometry and each side's multi-view residuals
+    are exact, so those checks pass it; the scale check keeps the longer side and lists the other frames with the
+    frame that splits them.  Without a cut nothing changes; scale_min_tracks 0 turns it off."""
+    from ctnerf_lite.ctnerf import frame_quality, multiview_check, scale_check
+
+    scales = [1.0] * 7 if cut is None else [1.0] * cut + [0.37] * (7 - cut)
+    truth, est, Ks, pairs = _chain(scales, n_pts=400, seed=5, cut=cut)
+    recs = frame_quality(est.float(), Ks.float(), pairs, list(pairs), list(range(8)), 0.5, 50)
+    recs = multiview_check(recs, est, Ks, pairs, get_config("smoke"))
+    assert all(r["registered"] for r in recs), [(r["frame"], r["reason"]) for r in recs]  # nothing else sees it
+    out = scale_check([dict(r) for r in recs], est, Ks, pairs, list(pairs), 3)
+    reg = [r["frame"] for r in out if r["registered"]]
+    if cut is None:
+        assert reg == list(range(8))
+    else:
+        main = list(range(cut + 1)) if cut >= 4 else list(range(cut, 8))  # the longer side, frame cut in both
+        assert reg == main, reg
+        why = next(r["reason"] for r in out if not r["registered"])
+        assert why.startswith("not tied in scale to the main reconstruction") and f"after frame {cut}," in why, why
+    assert all(r["registered"] for r in scale_check([dict(r) for r in recs], est, Ks, pairs, list(pairs), 0))
 
 
 def test_bundle_adjust_stops_once_the_poses_stand_still_at_the_same_minimum():

@@ -452,11 +452,11 @@ def test_cli_run_contract(tmp_path, capsys):
     data = write_synthetic(tmp_path / "data", "orbit", 10, (64, 48))
     out = tmp_path / "out"
     args = ["run", str(data), "--out", str(out), "--preset", "smoke", "--max-frames", "9"]
-    # a 64x48 toy run has too few matches to pass the registration check (tested on its own below); the
+    # a 64x48 toy run has too few matches to pass the registration checks (each tested on its own); the
     # contract here is the files, so the checks (and the deferral that uses them) are switched off
     args += [f"--set={k}={v}" for k, v in TINY.items()] + ["--set=quality_min_matches=0",
                                                            "--set=quality_max_sampson_px=1e9", "--set=defer=false",
-                                                           "--set=mv_check=false"]
+                                                           "--set=mv_check=false", "--set=scale_min_tracks=0"]
     assert main(args) == 0
     for f in ("transforms.json", "checkpoint.pt", "log.jsonl", "config.json", "metrics.json"):
         assert (out / f).is_file(), f

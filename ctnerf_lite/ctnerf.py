@@ -1977,7 +1977,7 @@ class Optimiser:
 
     def __init__(self, images, K, cfg, matcher, callback=None, gt_depth=None, names=None, dense_matcher=None,
                  judge_matcher=None):
-        self.cfg = cfg
+        self.cfg = cfg = resolve_background(cfg, images)  # 'auto' decided from the images, once
         self.dev = torch.device(cfg.device)
         self.images = torch.as_tensor(np.asarray(images), dtype=torch.float32, device=self.dev)
         self.N, self.H, self.W = self.images.shape[:3]
@@ -3310,7 +3310,6 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
     """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    cfg = resolve_background(cfg, images)
     n = len(images)
     train, _ = split_frames(n, cfg.test_every)
     if len(train) < cfg.n_init + 1:

@@ -144,7 +144,9 @@ def restore(state: dict, images, Ks) -> Optimiser:
     """The optimiser of a checkpoint (field, poses, bounds) over the run's training-resolution images."""
     from .config import Config
 
-    cfg = Config(**state["config"])
+    saved = dict(state["config"])
+    saved.setdefault("background", "white" if saved.get("white_bg") else "black")  # checkpoints before the field
+    cfg = Config(**saved)
     opt = make_optimiser(images, Ks, cfg, matcher=None)
     opt.load_state_dict(state)
     return opt

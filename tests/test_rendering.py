@@ -240,6 +240,10 @@ def test_background_is_estimated_from_the_image_borders(scene, expected):
     for chosen in ("white", "black"):
         c = resolve_background(get_config("smoke", background=chosen), imgs)
         assert (c.background, c.white_bg) == (chosen, chosen == "white")
+    from ctnerf_lite.ctnerf import make_optimiser  # an optimiser made directly decides it the same way
+
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    assert make_optimiser(imgs.astype(np.float32), K, get_config("smoke"), None).cfg.white_bg == (expected == "white")
 
 
 def test_distortion_loss_matches_brute_force():

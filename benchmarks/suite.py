@@ -6,6 +6,7 @@
     python benchmarks/suite.py --scaling            # wall time / peak RSS vs frames and vs resolution
     python benchmarks/suite.py --list               # the cases and their commands
     python benchmarks/suite.py --reseed 1           # held-out: the synthetic cases with other seeds
+    python benchmarks/suite.py --real-held-out      # held-out: the real scenes at strides / widths never tuned on
 
 Each case runs ``ctnerf-lite run`` as a subprocess (its own wall time and peak RSS, measured by wait4) and,
 when pycolmap is installed (``pip install -e '.[bench]'``), COLMAP on the same images at the same resolution
@@ -90,6 +91,25 @@ CASES = [
     Case("synth_smallsteps", "object on black, 2 deg steps (40 frames)", variant="dark", frames=40, arc_deg=80.0,
          seed=13),
     Case("synth_video", "room orbit as a video, 0.5 deg steps (48 frames)", frames=48, arc_deg=24.0, seed=14),
+]
+
+
+# Held out: the shared real scenes read at strides and widths that no default was chosen on (the development
+# cases above read them otherwise).  They test that the choices carry to other real sequences: steps twice or
+# three times as long, half the resolution.  Run with --real-held-out; never tune a default on them.
+REAL_HELD_OUT = [
+    Case("templeRing_every2", "real, dark background, 15 deg steps", shared="middlebury_templeRing",
+         run_args=["--width", "320", "--stride", "2"]),
+    Case("templeRing_160", "real, dark background, 160 px wide", shared="middlebury_templeRing",
+         run_args=["--width", "160"]),
+    Case("lego_every3", "object on white, 43 deg steps, rising", shared="lego_orbit", run_args=["--stride", "3"]),
+    Case("lego_128", "object on white, 14 deg steps, 128 px wide", shared="lego_orbit", run_args=["--width", "128"]),
+    Case("llff_fern_every2", "real, forward-facing, every 2nd frame", shared="llff_fern",
+         run_args=["--width", "400", "--stride", "2"]),
+    Case("llff_fern_200", "real, forward-facing, 200 px wide", shared="llff_fern", run_args=["--width", "200"]),
+    Case("dtu_scan24_every2", "real, rows over a sphere, every 2nd view", shared="dtu_scan24",
+         run_args=["--stride", "2"]),
+    Case("dtu_scan24_192", "real, rows over a sphere, 192 px wide", shared="dtu_scan24", run_args=["--width", "192"]),
 ]
 
 
@@ -391,6 +411,9 @@ def main(argv=None) -> int:
     ap.add_argument("--reseed", type=int, default=0, metavar="K",
                     help="held-out sequences: every synthetic case with seed + 100 K (new textures, path phase or "
                          "free path; the same kind of sequence), the real cases left out; run folder tag reseedK")
+    ap.add_argument("--real-held-out", action="store_true",
+                    help="held-out real sequences: the shared scenes at other strides and widths (REAL_HELD_OUT); "
+                         "run folder tag realheldout")
     ap.add_argument("--rescore", action="store_true",
                     help="judge finished runs again with the current registration check (no rerun)")
     a = ap.parse_args(argv)
@@ -405,6 +428,9 @@ def main(argv=None) -> int:
     if a.reseed:  # sequences no default was chosen on: the check that the suite's choices carry
         cases = [Case(**{**asdict(c), "seed": c.seed + 100 * a.reseed}) for c in cases if not c.shared]
         a.tag = "-".join(t for t in (f"reseed{a.reseed}", a.tag) if t)
+    if a.real_held_out:
+        cases = [quick_case(c) if a.quick else c for c in REAL_HELD_OUT]
+        a.tag = "-".join(t for t in ("realheldout", a.tag) if t)
     if a.only:
         unknown = set(a.only) - {c.name for c in cases}
         if unknown:
@@ -434,6 +460,7 @@ def main(argv=None) -> int:
     md = table(rows)
     machine = (f"{os.cpu_count()} CPU cores, preset {preset}{' ' + ' '.join(a.set) if a.set else ''}, "
                f"{f'seeds + {100 * a.reseed} (held out), ' if a.reseed else ''}"
+               f"{'real scenes at held-out strides / widths, ' if a.real_held_out else ''}"
                f"{time.strftime('%Y-%m-%d')}, "
                f"suite wall {time.perf_counter() - t0:.0f} s")
     print(f"{md}\n\n({machine})")

@@ -10,7 +10,7 @@ Detected from the folder, in this order:
 ``*_par.txt``                   Middlebury multi-view (x = K [R|t] X)
 ``cameras.npz`` (+ ``image/``)   IDR / NeuS / VolSDF: ``world_mat_i`` = K [R|t], ``scale_mat_i``
 ``sparse/0``, ``sparse``        COLMAP model, text or binary (``cameras``, ``images``)
-a folder of images              no poses; needs ``fov_deg=`` for K
+a folder of images              no poses; K from ``fov_deg=`` or the EXIF 35 mm focal length
 
 Every reader returns per-frame intrinsics (``Scene.Ks``); frames may differ.
 ==============================  ======================================================
@@ -417,18 +417,47 @@ def read_idr(root: Path) -> Scene:
                  [str(p.relative_to(root)) for p in files], root, None, None, "idr", meta)
 
 
+EXIF_IFD, EXIF_FOCAL_35MM = 0x8769, 0xA405  # the Exif sub-IFD and its FocalLengthIn35mmFilm tag (mm)
+
+
+def exif_focal_35mm(path) -> float | None:
+    """An image's 35 mm-equivalent focal length in mm from its EXIF (phones and most cameras write it), or None
+    where the file has none (PNG, frames cut from a video)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            v = im.getexif().get_ifd(EXIF_IFD).get(EXIF_FOCAL_35MM)
+    except (OSError, ValueError, SyntaxError):
+        return None
+    return float(v) if v else None
+
+
 def read_image_folder(folder: Path, fov_deg: float | None) -> Scene:
-    """A plain folder of images (no poses).  K from ``fov_deg`` (horizontal field of view)."""
+    """A plain folder of images (no poses).  K from ``fov_deg`` (horizontal field of view) or, without it, from
+    the images' EXIF 35 mm-equivalent focal length (the 36 mm side of that frame is the image's long side, as
+    COLMAP and nerfstudio read it), which every image must then carry, with one value."""
     files = _list_images(folder)
-    if fov_deg is None:
-        raise SceneError(f"{folder}: a plain image folder has no intrinsics; give its horizontal field of view "
-                         f"(--fov-deg on the command line, fov_deg= in Python)")
     images = read_images(files)
     h, w = images.shape[1:3]
+    source = "fov_deg"
+    if fov_deg is None:
+        f35 = {p.name: exif_focal_35mm(p) for p in files}
+        values = set(f35.values())
+        if None in values:
+            raise SceneError(f"{folder}: a plain image folder has no intrinsics and "
+                             f"{next(n for n, v in f35.items() if v is None)} has no EXIF 35 mm focal length; give "
+                             f"the horizontal field of view (--fov-deg on the command line, fov_deg= in Python)")
+        if len(values) > 1:
+            mm = ", ".join(f"{v:g}" for v in sorted(values))
+            raise SceneError(f"{folder}: the images' EXIF 35 mm focal lengths differ ({mm} mm: a zoom changed); one "
+                             f"camera is assumed, give --fov-deg (fov_deg= in Python) to override")
+        f = values.pop() / 36.0 * max(w, h)
+        fov_deg, source = math.degrees(2 * math.atan(0.5 * w / f)), "exif_focal_35mm"
     f = 0.5 * w / math.tan(math.radians(fov_deg) / 2)
     K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
     return Scene(images, K, None, [p.stem for p in files], [p.name for p in files], folder, None, None,
-                 "images", {"fov_deg": fov_deg})
+                 "images", {"fov_deg": fov_deg, "intrinsics_from": source})
 
 
 # ----------------------------------------------------------------------------- entry point

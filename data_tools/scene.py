@@ -178,6 +178,8 @@ class Scene:
         if not self.shared_K:
             f = self.Ks[:, 0, 0]
             kline = f"per frame ({len(self)}); fx {f.min():.3f} .. {f.max():.3f}; frame 0: " + kline
+        if self.meta.get("intrinsics_from") == "exif_focal_35mm":
+            kline += f" (from the EXIF 35 mm focal length: {self.meta['fov_deg']:.1f} deg horizontal field of view)"
         lines = [f"format   : {self.format}", f"frames   : {len(self)}", f"size     : {W}x{H}",
                  f"K        : {kline}",
                  f"poses    : {'yes (OpenCV c2w)' if self.c2w is not None else 'no'}",

@@ -2,6 +2,7 @@
 import filecmp
 import json
 import math
+import re
 import struct
 import warnings
 
@@ -258,6 +259,40 @@ def test_plain_folder_needs_fov(tmp_path):
         load_scene(tmp_path)
     s = load_scene(tmp_path, fov_deg=60)
     assert s.c2w is None and s.K[0, 0] == pytest.approx(20 / math.tan(math.radians(30)))
+
+
+def _write_jpegs(folder, focal_35mm, size=(48, 32)):
+    """JPEGs with the EXIF FocalLengthIn35mmFilm tag (None: no EXIF), as a phone writes them."""
+    from PIL import Image
+
+    from data_tools.readers import EXIF_FOCAL_35MM, EXIF_IFD
+
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for k, f35 in enumerate(focal_35mm):
+        im = Image.fromarray(rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8))
+        exif = Image.Exif()
+        if f35 is not None:
+            exif.get_ifd(EXIF_IFD)[EXIF_FOCAL_35MM] = f35
+        im.save(folder / f"img_{k}.jpg", exif=exif.tobytes())
+
+
+@pytest.mark.parametrize("size", [(48, 32), (32, 48)])
+def test_plain_folder_takes_k_from_exif_35mm_focal(tmp_path, size):
+    _write_jpegs(tmp_path / "images", [26, 26, 26], size)
+    s = load_scene(tmp_path)
+    f = 26 / 36 * max(size)  # the 35 mm frame's 36 mm side is the image's long side
+    assert s.K[0, 0] == pytest.approx(f) and s.K[1, 1] == pytest.approx(f)
+    assert s.K[0, 2] == pytest.approx(size[0] / 2) and s.meta["intrinsics_from"] == "exif_focal_35mm"
+    assert load_scene(tmp_path, fov_deg=60).K[0, 0] == pytest.approx(0.5 * size[0] / math.tan(math.radians(30)))
+
+
+@pytest.mark.parametrize("focals,words", [([26, None, 26], "img_1.jpg has no EXIF"),
+                                          ([26, 52, 26], "focal lengths differ (26, 52 mm")])
+def test_plain_folder_exif_missing_or_mixed_is_named(tmp_path, focals, words):
+    _write_jpegs(tmp_path / "images", focals)
+    with pytest.raises(SceneError, match=re.escape(words)):
+        load_scene(tmp_path)
 
 
 # ----------------------------------------------------------------------------- synthetic generator

@@ -91,6 +91,7 @@ CASES = [
     Case("synth_smallsteps", "object on black, 2 deg steps (40 frames)", variant="dark", frames=40, arc_deg=80.0,
          seed=13),
     Case("synth_video", "room orbit as a video, 0.5 deg steps (48 frames)", frames=48, arc_deg=24.0, seed=14),
+    Case("synth_walk", "walking ahead past the objects: forward motion", trajectory="walk", seed=15),
 ]
 
 

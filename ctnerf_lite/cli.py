@@ -493,7 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("synth", help="render a synthetic sequence (nerfstudio folder with exact depth)")
     s.add_argument("out")
-    s.add_argument("--trajectory", default="orbit", choices=["orbit", "free", "forward"])
+    s.add_argument("--trajectory", default="orbit", choices=["orbit", "free", "forward", "walk"])
     s.add_argument("--frames", type=int, default=30)
     s.add_argument("--size", type=_size, default=(160, 120), help="WxH, e.g. 160x120")
     s.add_argument("--seed", type=int, default=0)

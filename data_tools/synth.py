@@ -13,7 +13,8 @@ Rendering is analytic ray casting in numpy (no GPU, no files). Colours are super
 (pixel centres at +0.5, OpenCV camera axes, world z up).
 
 Trajectories: ``orbit`` (full 360 deg, elevation varying), ``free`` (handheld-like: irregular
-speed, roll, wandering look-at point) and ``forward`` (LLFF-like, facing one side).
+speed, roll, wandering look-at point), ``forward`` (LLFF-like, facing one side) and ``walk`` (a handheld walk
+past the objects, looking ahead: forward motion, so the epipole lies inside the image).
 
 Variants (``variant=``), each harder for a matcher or for the field than the default ``room``:
 
@@ -383,7 +384,7 @@ def _smooth(rng, u: np.ndarray, amp: float, n_waves: int = 3) -> np.ndarray:
 
 
 def trajectory(kind: str, n: int, seed: int = 0, spec: dict | None = None, arc_deg: float = 360.0) -> np.ndarray:
-    """Camera path of ``n`` c2w [n,4,4] (OpenCV axes).  kind: orbit | free | forward.
+    """Camera path of ``n`` c2w [n,4,4] (OpenCV axes).  kind: orbit | free | forward | walk.
 
     ``spec`` (a variant's :func:`scene_spec`) sets where the cameras look and how far they stay; ``arc_deg``
     is the orbit's span (360: a full circle, n frames 360/n degrees apart).
@@ -425,7 +426,18 @@ def trajectory(kind: str, n: int, seed: int = 0, spec: dict | None = None, arc_d
         eyes = np.stack([k * rr * np.cos(ang), np.full(n, -3.9 * k), tgt0[2] + k * (0.6 + 0.6 * rr * np.sin(ang))], 1)
         eyes += rng.normal(0, 0.02 * k, eyes.shape)
         return np.stack([look_at(e, tgt0 + k * np.array([0.0, 0.5, 0.0])) for e in eyes])
-    raise ValueError(f"unknown trajectory '{kind}' (use orbit, free or forward)")
+    if kind == "walk":  # a handheld walk past the objects, looking ahead: forward motion, the epipole in view
+        k = rad0 / 3.6
+        u = np.linspace(0, 1, n)
+        speed = rng.uniform(0.6, 1.4, n - 1)  # irregular steps
+        x = -5.0 * k + 7.5 * k * np.concatenate([[0.0], np.cumsum(speed) / speed.sum()])
+        eyes = np.stack([x, k * (-2.6 + _smooth(rng, u, 0.3)),
+                         tgt0[2] + k * (0.9 + _smooth(rng, u, 0.1)) + 0.03 * k * np.sin(9 * math.pi * u)], 1)
+        yaw = np.radians(5.0 + 55.0 * u ** 2 + _smooth(rng, u, 10.0))  # ahead (+x), swaying, turning to the objects
+        pitch = np.radians(-8.0 + _smooth(rng, u, 4.0))
+        look = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], 1)
+        return np.stack([look_at(e, e + d, r) for e, d, r in zip(eyes, look, _smooth(rng, u, 4.0))])
+    raise ValueError(f"unknown trajectory '{kind}' (use orbit, free, forward or walk)")
 
 
 # ----------------------------------------------------------------------------- writing

@@ -345,6 +345,12 @@ def test_trajectories():
     fwd = trajectory("forward", 20)
     z = fwd[:, :3, 2]
     assert (z @ z.mean(0) / np.linalg.norm(z.mean(0))).min() > 0.97
+    walk = trajectory("walk", 30, seed=15)
+    step = np.diff(walk[:, :3, 3], axis=0)  # [29, 3]
+    ahead = np.einsum("ij,ij->i", step / np.linalg.norm(step, axis=1, keepdims=True), walk[:-1, :3, 2])
+    assert np.median(ahead) > 0.7  # it moves along its optical axis: the epipole lies inside the image
+    rel = rotation_error_deg(walk[:-1, :3, :3], walk[1:, :3, :3])
+    assert rel.max() < 10 and np.ptp(walk[:, 2, 3]) < 0.5  # turning a few degrees a step, at one height
 
 
 def test_depth_is_exact_z(orbit_small):

@@ -270,8 +270,9 @@ def cmd_run(a) -> int:
     require(cfg.matcher)  # a missing learned matcher is named now, not after the first frames
     from ctnerf_lite.ctnerf import estimate_background, resolve_background
 
-    bg_auto = cfg.background == "auto"
-    cfg = resolve_background(cfg, scene.images)  # 'auto' decided here, so that --resume compares decided settings
+    bg_name, bg_share = estimate_background(scene.images) if cfg.background == "auto" else (cfg.background, None)
+    cfg = resolve_background(cfg.replace(background=bg_name), scene.images)  # 'auto' decided once, here, so that
+    # --resume compares decided settings
     fingerprint = input_fingerprint(a, scene)
     resume_state = None
     if ck.is_file():
@@ -301,8 +302,8 @@ def cmd_run(a) -> int:
     print(f"{len(scene)} frames at {scene.size[0]}x{scene.size[1]} (matching at {full.size[0]}x{full.size[1]}"
           f"{f' x{up}' if up > 1 else ''}), preset {cfg.preset}, method {cfg.method}; "
           f"poses in the data are used for evaluation only")
-    if bg_auto:
-        print(f"background {cfg.background}: {100 * estimate_background(scene.images)[1]:.0f} % of the images' border "
+    if bg_share is not None:
+        print(f"background {cfg.background}: {100 * bg_share:.0f} % of the images' border "
               f"pixels are near white ({'composited on white' if cfg.white_bg else 'nothing composited'}; "
               f"--set background=white|black decides it)")
     if cfg.device == "cpu" and scene.size[0] > 1024:
@@ -362,7 +363,10 @@ def cmd_run(a) -> int:
     n, k = len(scene), report["registered"]
     msg = f"done in {secs:.0f} s: {k} of {n} frames registered -> {out / 'transforms.json'}"
     if scene.c2w is not None:
-        msg += (f"\nvs ground truth (Sim(3)-aligned, registered frames): mean rotation error "
+        over = ("Sim(3)-aligned, registered frames" if k >= 3 else "every posed frame, Sim(3)-aligned on them: none "
+                "registered" if k == 0 else f"the {k} registered frames, Sim(3)-aligned on every posed frame: too few "
+                f"registered to align on")
+        msg += (f"\nvs ground truth ({over}): mean rotation error "
                 f"{metrics['rot_mean_deg']:.2f} deg, mean centre error {100 * metrics['trans_rel']:.2f} % of the "
                 f"trajectory extent")
         sd = metrics["align_rot_sd_deg"]

@@ -2721,20 +2721,31 @@ class Optimiser:
 
     @torch.no_grad()
     def _pick_start(self, i: int, cands: dict, ms: list, start) -> torch.Tensor:
-        """The candidate with the lowest median Sampson error over frame i's matches (``start`` if none)."""
+        """The candidate with the lowest median Sampson error over frame i's matches (``start`` if none); with
+        cfg.start_judge_tracks plus the median reprojection error of the tracks' triangulated points seen in frame
+        i (px, where at least 6 are): on a narrow view an epipolar error alone cannot tell a rotation traded for a
+        translation (the bas-relief ambiguity), 3D points can."""
         if not cands:
             return start
         if len(cands) == 1:
             (name, (c2w, info)), = cands.items()
             self.init_info[i] = f"{name} ({info})"
             return c2w
-        scores = {}
+        T = self.tracks
+        o = torch.nonzero(T.frame == i)[:, 0] if self.cfg.start_judge_tracks and T is not None and T.n else []
+        scores, reproj = {}, {}
         for name, (c2w, _) in cands.items():
             d = torch.cat([sampson_px(q, p, self.poses([a])[0], c2w, self.Ks[a], self.Ks[i]) for a, q, p in ms])
             scores[name] = float(d.median())
-        name = min(scores, key=scores.get)
+            if len(o) >= 6:
+                uv, z = project(self.points.detach()[T.track[o]], c2w.to(self.points.dtype), self.Ks[i])
+                r = torch.where(z > 0, (uv - T.uv[o].to(uv.dtype)).norm(dim=-1), torch.full_like(z, 1e3))
+                reproj[name] = float(r.median())
+        total = {k: v + reproj.get(k, 0.0) for k, v in scores.items()}
+        name = min(total, key=total.get)
+        seen = "; tracks' reprojection px " + ", ".join(f"{k} {v:.2f}" for k, v in reproj.items()) if reproj else ""
         self.init_info[i] = f"{name} ({cands[name][1]}; median Sampson px " + \
-            ", ".join(f"{k} {v:.2f}" for k, v in scores.items()) + ")"
+            ", ".join(f"{k} {v:.2f}" for k, v in scores.items()) + seen + ")"
         return cands[name][0]
 
     # the stages of the schedule, each a Stage (notebook 04 prints them)

@@ -10,6 +10,7 @@ from conftest import made_once
 from ctnerf_lite.config import get_config
 from ctnerf_lite.ctnerf import (
     SceneBox,
+    align_sim3,
     centre_given_rotation,
     compose_update,
     essential_init,
@@ -650,6 +651,41 @@ def test_best_track_init_runs_and_reports_its_choice(orbit96):
               progress=False)
     inits = [e["init"] for e in res.log if e["stage"] == "track"]
     assert len(inits) == 3 and all(s.split()[0] in ("pnp", "essential") for s in inits), inits
+
+
+@pytest.mark.parametrize("order", ["wrong first", "right first"])
+def test_start_ties_on_epipolar_error_are_broken_by_the_tracks(orbit96, monkeypatch, order):
+    """cfg.start_judge_tracks: two starts of frame 3 whose epipolar errors tie (as a rotation traded for a
+    translation ties on a narrow view: lego at 128 px, 0.25 against 0.26 px at 11 deg off) -- the true pose and
+    the true pose turned 10 deg about its own centre.  The tracks' points, triangulated from frames 0-2, reproject
+    within a pixel or two under the true one and many pixels off under the other, so the true one wins in either
+    order; judged by the epipolar error alone, the tie goes to the first."""
+    import ctnerf_lite.ctnerf as core
+
+    imgs, _, K, gt = orbit96
+    cfg = get_config("smoke", test_every=0, **TINY)
+    opt = make_optimiser(imgs[:4], K, cfg, _matcher(imgs, cfg))
+    opt.initialise()
+    opt.add_edges(3)
+    opt.update_tracks(opt.active)
+    P = opt.poses().detach().double().numpy()
+    true = align_sim3(gt[:3], P[:3], with_rotation=True).apply_c2w(gt[3:4])[0]
+    wrong = true.copy()
+    wrong[:3, :3] = true[:3, :3] @ cv2_rodrigues([0.0, np.radians(10), 0.0])
+    cands = {"essential": (torch.tensor(wrong, dtype=torch.float32), "-"),
+             "tracks": (torch.tensor(true, dtype=torch.float32), "-")}
+    if order == "right first":
+        cands = dict(reversed(list(cands.items())))
+    monkeypatch.setattr(core, "sampson_px", lambda q, *a: torch.full((len(q),), 0.25))  # a tie
+    ms = [(a, *opt.pair(a, 3)[:2]) for a in opt.edges_of(3)]
+    got = opt._pick_start(3, cands, ms, opt.poses([2])[0].detach())
+    assert torch.equal(got, cands["tracks"][0]) and opt.init_info[3].startswith("tracks"), opt.init_info[3]
+    px = dict(kv.split() for kv in opt.init_info[3].split("reprojection px ")[1].rstrip(")").split(", "))
+    assert float(px["tracks"]) < 2.0 and float(px["essential"]) > 5.0, px  # 0.21, 15.40
+    opt.cfg = opt.cfg.replace(start_judge_tracks=False)
+    first = next(iter(cands))
+    assert torch.equal(opt._pick_start(3, cands, ms, opt.poses([2])[0].detach()), cands[first][0])
+    assert "reprojection" not in opt.init_info[3]
 
 
 def test_object_bounds_only_for_compact_objects():

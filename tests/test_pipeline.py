@@ -663,7 +663,7 @@ def test_start_ties_on_epipolar_error_are_broken_by_the_tracks(orbit96, monkeypa
     import ctnerf_lite.ctnerf as core
 
     imgs, _, K, gt = orbit96
-    cfg = get_config("smoke", test_every=0, **TINY)
+    cfg = get_config("smoke", test_every=0, **TINY, track_init="best", start_judge_tracks=True)
     opt = make_optimiser(imgs[:4], K, cfg, _matcher(imgs, cfg))
     opt.initialise()
     opt.add_edges(3)

@@ -239,10 +239,6 @@ class Config:
     track_init: str = "best"
     """Start of tracking: 'previous' (P_{i-1}, the paper), 'pnp' (PnP-RANSAC on rendered depth) or 'best' (PnP or
     the essential-matrix rotation, whichever has the lower epipolar error)."""
-    start_judge_tracks: bool = False
-    """With track_init='best': starts whose median epipolar errors tie (within 1.2x + 0.02 px of the lowest) are
-    told apart by the reprojection error of the tracks' triangulated points seen in the new frame (an epipolar
-    error cannot tell a rotation traded for a translation on a narrow view); False: the lowest epipolar error."""
     init_rot: str = "essential"
     """Rotations of the first frames: 'fixed' (identity, the paper) or 'essential' (from the essential matrix)."""
     init_loop_deg: float = 10.0

@@ -1395,7 +1395,6 @@ def split_frames(n: int, test_every: int):
 
 
 DENSE_MIN_EIG = 1e-3  # the texture check of weak links' dense matches (:func:`ctnerf_lite.matchers.match_dense`)
-START_TIE = (1.2, 0.02)  # starts within 1.2 x the lowest median Sampson error + 0.02 px tie (cfg.start_judge_tracks)
 JUDGED_BY_SIFT = ("dense",)  # matchers whose matches cannot judge a pose: with them the checks use SIFT matches
 
 
@@ -2722,35 +2721,20 @@ class Optimiser:
 
     @torch.no_grad()
     def _pick_start(self, i: int, cands: dict, ms: list, start) -> torch.Tensor:
-        """The candidate with the lowest median Sampson error over frame i's matches (``start`` if none).  With
-        cfg.start_judge_tracks, candidates within START_TIE of the lowest tie, and of those the one whose median
-        reprojection error of the tracks' triangulated points seen in frame i (px, where at least 6 are) is lowest
-        wins: on a narrow view an epipolar error alone cannot tell a rotation traded for a translation (the
-        bas-relief ambiguity), 3D points can.  Only ties: a start's centre comes from the field's rendered depth,
-        whose error early in a run would make a right rotation lose to a wrong one on reprojection alone."""
+        """The candidate with the lowest median Sampson error over frame i's matches (``start`` if none)."""
         if not cands:
             return start
         if len(cands) == 1:
             (name, (c2w, info)), = cands.items()
             self.init_info[i] = f"{name} ({info})"
             return c2w
-        T = self.tracks
-        o = torch.nonzero(T.frame == i)[:, 0] if self.cfg.start_judge_tracks and T is not None and T.n else []
-        scores, reproj = {}, {}
+        scores = {}
         for name, (c2w, _) in cands.items():
             d = torch.cat([sampson_px(q, p, self.poses([a])[0], c2w, self.Ks[a], self.Ks[i]) for a, q, p in ms])
             scores[name] = float(d.median())
-            if len(o) >= 6:
-                uv, z = project(self.points.detach()[T.track[o]], c2w.to(self.points.dtype), self.Ks[i])
-                r = torch.where(z > 0, (uv - T.uv[o].to(uv.dtype)).norm(dim=-1), torch.full_like(z, 1e3))
-                reproj[name] = float(r.median())
         name = min(scores, key=scores.get)
-        tied = [k for k in reproj if scores[k] <= START_TIE[0] * scores[name] + START_TIE[1]]
-        if len(tied) > 1 and name in tied:
-            name = min(tied, key=reproj.get)
-        seen = "; tracks' reprojection px " + ", ".join(f"{k} {v:.2f}" for k, v in reproj.items()) if reproj else ""
         self.init_info[i] = f"{name} ({cands[name][1]}; median Sampson px " + \
-            ", ".join(f"{k} {v:.2f}" for k, v in scores.items()) + seen + ")"
+            ", ".join(f"{k} {v:.2f}" for k, v in scores.items()) + ")"
         return cands[name][0]
 
     # the stages of the schedule, each a Stage (notebook 04 prints them)

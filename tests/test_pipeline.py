@@ -10,7 +10,6 @@ from conftest import made_once
 from ctnerf_lite.config import get_config
 from ctnerf_lite.ctnerf import (
     SceneBox,
-    align_sim3,
     centre_given_rotation,
     compose_update,
     essential_init,
@@ -652,46 +651,6 @@ def test_best_track_init_runs_and_reports_its_choice(orbit96):
     inits = [e["init"] for e in res.log if e["stage"] == "track"]
     assert len(inits) == 3 and all(s.split()[0] in ("pnp", "essential") for s in inits), inits
 
-
-@pytest.mark.parametrize("order", ["wrong first", "right first"])
-def test_start_ties_on_epipolar_error_are_broken_by_the_tracks(orbit96, monkeypatch, order):
-    """cfg.start_judge_tracks: two starts of frame 3 whose epipolar errors tie (as a rotation traded for a
-    translation ties on a narrow view: lego at 128 px, 0.25 against 0.26 px at 11 deg off) -- the true pose and
-    the true pose turned 10 deg about its own centre.  The tracks' points, triangulated from frames 0-2, reproject
-    within a pixel or two under the true one and many pixels off under the other, so the true one wins in either
-    order; judged by the epipolar error alone, the tie goes to the first.  Where the epipolar errors do not tie,
-    they decide, whatever the reprojection (a start's centre comes from the field's rendered depth, which early
-    in a run can put a right rotation hundreds of pixels off: templeRing every 2nd frame broke when reprojection
-    decided every start)."""
-    import ctnerf_lite.ctnerf as core
-
-    imgs, _, K, gt = orbit96
-    cfg = get_config("smoke", test_every=0, **TINY, track_init="best", start_judge_tracks=True)
-    opt = make_optimiser(imgs[:4], K, cfg, _matcher(imgs, cfg))
-    opt.initialise()
-    opt.add_edges(3)
-    opt.update_tracks(opt.active)
-    P = opt.poses().detach().double().numpy()
-    true = align_sim3(gt[:3], P[:3], with_rotation=True).apply_c2w(gt[3:4])[0]
-    wrong = true.copy()
-    wrong[:3, :3] = true[:3, :3] @ cv2_rodrigues([0.0, np.radians(10), 0.0])
-    cands = {"essential": (torch.tensor(wrong, dtype=torch.float32), "-"),
-             "tracks": (torch.tensor(true, dtype=torch.float32), "-")}
-    if order == "right first":
-        cands = dict(reversed(list(cands.items())))
-    sampson = {"tie": (0.25, 0.26)}  # (wrong, true) median Sampson px
-    monkeypatch.setattr(core, "sampson_px", lambda q, p, Pa, c2w, *k: torch.full(
-        (len(q),), sampson["tie"][0] if torch.equal(c2w, cands["essential"][0]) else sampson["tie"][1]))
-    ms = [(a, *opt.pair(a, 3)[:2]) for a in opt.edges_of(3)]
-    pick = lambda: opt._pick_start(3, cands, ms, opt.poses([2])[0].detach())  # noqa: E731
-    assert torch.equal(pick(), cands["tracks"][0]) and opt.init_info[3].startswith("tracks"), opt.init_info[3]
-    px = dict(kv.split() for kv in opt.init_info[3].split("reprojection px ")[1].rstrip(")").split(", "))
-    assert float(px["tracks"]) < 2.0 and float(px["essential"]) > 5.0, px  # 0.21, 15.40
-    sampson["tie"] = (0.10, 0.26)  # no tie: the epipolar error decides
-    assert torch.equal(pick(), cands["essential"][0]) and opt.init_info[3].startswith("essential")
-    sampson["tie"] = (0.25, 0.25)
-    opt.cfg = opt.cfg.replace(start_judge_tracks=False)
-    assert torch.equal(pick(), cands[next(iter(cands))][0]) and "reprojection" not in opt.init_info[3]
 
 def test_object_bounds_only_for_compact_objects():
     rng = np.random.default_rng(0)

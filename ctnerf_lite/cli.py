@@ -270,9 +270,9 @@ def cmd_run(a) -> int:
     require(cfg.matcher)  # a missing learned matcher is named now, not after the first frames
     from ctnerf_lite.ctnerf import estimate_background, resolve_background
 
+    # 'auto' is decided once, here, so that --resume compares decided settings
     bg_name, bg_share = estimate_background(scene.images) if cfg.background == "auto" else (cfg.background, None)
-    cfg = resolve_background(cfg.replace(background=bg_name), scene.images)  # 'auto' decided once, here, so that
-    # --resume compares decided settings
+    cfg = resolve_background(cfg.replace(background=bg_name), scene.images)
     fingerprint = input_fingerprint(a, scene)
     resume_state = None
     if ck.is_file():
@@ -363,9 +363,12 @@ def cmd_run(a) -> int:
     n, k = len(scene), report["registered"]
     msg = f"done in {secs:.0f} s: {k} of {n} frames registered -> {out / 'transforms.json'}"
     if scene.c2w is not None:
-        over = ("Sim(3)-aligned, registered frames" if k >= 3 else "every posed frame, Sim(3)-aligned on them: none "
-                "registered" if k == 0 else f"the {k} registered frames, Sim(3)-aligned on every posed frame: too few "
-                f"registered to align on")
+        if k >= 3:
+            over = "Sim(3)-aligned, registered frames"
+        elif k == 0:
+            over = "every posed frame, Sim(3)-aligned on them: none registered"
+        else:
+            over = f"the {k} registered frames, Sim(3)-aligned on every posed frame: too few registered to align on"
         msg += (f"\nvs ground truth ({over}): mean rotation error "
                 f"{metrics['rot_mean_deg']:.2f} deg, mean centre error {100 * metrics['trans_rel']:.2f} % of the "
                 f"trajectory extent")

@@ -300,6 +300,10 @@ class Config:
     ways and against the epipolar geometry; the registration checks still judge the sparse ones; 0 = never)."""
     warn_min_matches: int = 25
     """Warn (stderr, report.json) about consecutive registered frames with fewer verified matches than this."""
+    warn_max_centre_sd: float = 0.01
+    """A pair without parallax is warned of unless the final BA's tracks fix the later frame's step to within this
+    share of the scene's depth (1-sigma of its centre relative to the frame before; a pause or a pan inside a
+    sequence that moves elsewhere is fixed by points triangulated from other frames)."""
     test_every: int = 0
     """Hold out every n-th frame (frames 7, 15, 23, ... for 8: the paper's protocol) as test views; 0 = none (every
     frame trains and is posed by the incremental chain: the default, what a pose tool is for)."""
@@ -385,7 +389,8 @@ RANGES = {
     "mv_max_median_px": (0, INF),
     "mv_min_inlier_share": (0, 1), "link_contest_px": (0, INF), "min_parallax_deg": (0, 180), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),
-    "warn_min_matches": (0, 1 << 24), "defer_retry_every": (1, 1 << 16), "dense_below": (0, 1 << 24),
+    "warn_min_matches": (0, 1 << 24), "warn_max_centre_sd": (0, INF), "defer_retry_every": (1, 1 << 16),
+    "dense_below": (0, 1 << 24),
     "test_every": (0, 1 << 16),
     "seed": (0, 2**63 - 1), "threads": (0, 1024),
 }

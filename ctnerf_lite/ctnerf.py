@@ -1312,19 +1312,53 @@ def rotation_sd_deg(frames: list, cov: torch.Tensor, c2w: torch.Tensor, chain: l
     return out
 
 
+def centre_sd(frames: list, cov: torch.Tensor, c2w: torch.Tensor, chain: list, fixed: int, depth: float) -> dict:
+    """Per frame of ``chain`` but the first: the 1-sigma of its centre relative to the frame before it in ``chain``,
+    along the loosest axis, as a share of ``depth`` (the points' median distance from the cameras): how firmly the
+    tracks fix one step's position.  A camera that only turned (a pan, a pause) still has its position fixed by
+    points triangulated from other frames; nothing fixes it where no point is.  The centre of c2w exp(xi) moves by
+    R rho to first order, so C_b - C_a has covariance R_b S_bb R_b^T + R_a S_aa R_a^T - R_a S_ab R_b^T - R_b S_ba
+    R_a^T.  A frame that nothing observed, or a covariance that could not be formed, gives None.  frames, cov as
+    :func:`pose_covariance` returns them; c2w [N,4,4].  -> {frame: share or None}."""
+    c2w = c2w.detach().double()
+    at = {k: i for i, k in enumerate(frames)}
+    zero, nan = torch.zeros(3, 3, dtype=torch.float64), torch.full((3, 3), float("nan"), dtype=torch.float64)
+
+    def block(a, b):  # Cov(C_a, C_b), world axes
+        if (a not in at and a != fixed) or (b not in at and b != fixed):
+            return nan
+        if a == fixed or b == fixed:
+            return zero
+        return c2w[a, :3, :3] @ cov[at[a], at[b], :3, :3] @ c2w[b, :3, :3].T
+
+    out = {}
+    for a, b in zip(chain[:-1], chain[1:]):
+        M = block(a, a) + block(b, b) - block(a, b) - block(b, a)
+        ok = bool(torch.isfinite(M).all()) and depth > 0
+        out[int(b)] = round(float(torch.linalg.eigvalsh(M).clamp_min(0).max().sqrt()) / depth, 6) if ok else None
+    return out
+
+
 def pose_uncertainty(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames: list, fixed: int, cfg) -> dict:
-    """:func:`rotation_sd_deg` of ``frames`` (sorted) under the tracks as the final BA (:meth:`Optimiser.lm_ba`)
-    sees them: triangulated from ``frames`` with its inlier gate, its Huber threshold, the noise of a pixel
-    coordinate estimated from their median reprojection error (:func:`track_noise_px`; a 2-D Gaussian's median
-    radius is 1.177 sigma).  -> {frame: {"rot_sd_deg", "rel_rot_sd_deg"}}, {} when nothing is tracked."""
+    """:func:`rotation_sd_deg` and :func:`centre_sd` of ``frames`` (sorted) under the tracks as the final BA
+    (:meth:`Optimiser.lm_ba`) sees them: triangulated from ``frames`` with its inlier gate, its Huber threshold, the
+    noise of a pixel coordinate estimated from their median reprojection error (:func:`track_noise_px`; a 2-D
+    Gaussian's median radius is 1.177 sigma).  -> {frame: {"rot_sd_deg", "rel_rot_sd_deg", "rel_centre_sd"}}
+    ("rel_centre_sd" for every frame but the first), {} when nothing is tracked."""
     if len(frames) < 2 or tracks.n == 0:
         return {}
     sigma = track_noise_px(tracks, c2w, Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
     max_px = min(max(cfg.polish_inlier_sigma * sigma, 0.5), cfg.track_max_px)
     X, valid, inl = triangulate_tracks(tracks, c2w, Ks, frames, max_px, cfg.track_min_angle_deg, return_inliers=True)
-    moving, cov = pose_covariance(tracks, valid[tracks.track] & inl, X, c2w, Ks, fixed, sigma / 1.1774,
+    obs = valid[tracks.track] & inl
+    moving, cov = pose_covariance(tracks, obs, X, c2w, Ks, fixed, sigma / 1.1774,
                                   max(cfg.polish_huber_sigma * sigma, 0.1))
-    return rotation_sd_deg(moving, cov, c2w, sorted(frames), fixed)
+    out = rotation_sd_deg(moving, cov, c2w, sorted(frames), fixed)
+    f, t = tracks.frame[obs], tracks.track[obs]
+    depth = float((X[t].double() - c2w[f, :3, 3].double()).norm(dim=-1).median()) if len(t) else 0.0
+    for k, v in centre_sd(moving, cov, c2w, sorted(frames), fixed, depth).items():
+        out[k]["rel_centre_sd"] = v
+    return out
 
 
 # =============================================================================================
@@ -1774,14 +1808,18 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px:
 
 
 def chain_warnings(c2w, Ks, pairs: dict, frames: list, min_matches: int = 25, min_parallax_px: float = 0.5,
-                   jump_ratio: float = 5.0, names: list | None = None) -> list:
+                   jump_ratio: float = 5.0, names: list | None = None, centre_sd: dict | None = None,
+                   max_centre_sd: float = 0.01) -> list:
     """Warnings a user needs about the chain of posed ``frames`` (sorted indices), from the final poses and the
     verified matches of each consecutive pair (depth-free):
 
     - ``low-matches``: fewer than ``min_matches`` verified matches between consecutive frames;
     - ``no-parallax``: the median residual of the matches under the rotation-only (infinite) homography
       K_b R_b^T R_a K_a^-1 is below ``min_parallax_px``: the two views are (almost) the same or differ by a pure
-      rotation, so the frame's position (and the scene's depth) is not constrained by them;
+      rotation, so the frame's position (and the scene's depth) is not constrained by them.  With ``centre_sd``
+      ({frame: share}, :func:`centre_sd` from the final BA) a frame whose step's centre the tracks' points fix to
+      within ``max_centre_sd`` of the scene's depth is not warned of: its position rests on points triangulated
+      from other frames (a pause or a pan inside a sequence that moves elsewhere);
     - ``pose-jump``: a step between consecutive frames ``jump_ratio`` times the median step (centre distance, or
       rotation angle when it is also above 15 degrees).
     c2w [N,4,4], Ks [N,3,3] (tensors or arrays), pairs {(i, j): (q, p, conf)}, ``names`` label the frames in the
@@ -1807,7 +1845,8 @@ def chain_warnings(c2w, Ks, pairs: dict, frames: list, min_matches: int = 25, mi
             H = Ks[b] @ c2w[b, :3, :3].T @ c2w[a, :3, :3] @ np.linalg.inv(Ks[a])
             x = np.concatenate([q, np.ones((len(q), 1))], 1) @ H.T
             r = float(np.median(np.linalg.norm(x[:, :2] / x[:, 2:3] - p, axis=1)))
-            if r < min_parallax_px:
+            fixed = centre_sd is not None and centre_sd.get(b) is not None and centre_sd[b] <= max_centre_sd
+            if r < min_parallax_px and not fixed:
                 out.append({"frame": int(b), "kind": "no-parallax",
                             "message": f"{nm(b)}: near-zero parallax with {nm(a)} (median {r:.2f} px after "
                                        f"removing the rotation): the same view or a pure rotation, so its position "
@@ -3138,6 +3177,7 @@ class Optimiser:
             if name == "polish":  # how well the tracks fix each frame's rotation there (report.json)
                 sd = pose_uncertainty(T, P, self.Ks, sorted(frames), fixed, cfg)
                 entry["rotation_sd_deg"] = [[k, v["rot_sd_deg"], v.get("rel_rot_sd_deg")] for k, v in sd.items()]
+                entry["centre_sd"] = [[k, v["rel_centre_sd"]] for k, v in sd.items() if "rel_centre_sd" in v]
         self.log.append(entry)
         self.stage_count += 1
         if self.callback:
@@ -3241,15 +3281,18 @@ class Optimiser:
         c2w[sorted(self.deferred)] = np.nan  # no pose: never a guess written as if it were one
         q = self.quality(final=True)
         sd = next((e["rotation_sd_deg"] for e in reversed(self.log) if "rotation_sd_deg" in e), [])
+        csd = next((dict(e["centre_sd"]) for e in reversed(self.log) if "centre_sd" in e), {})
         sd = {k: (a, b) for k, a, b in sd}
-        for r in q:  # the final BA's covariance: how well the tracks fix this frame's rotation
+        for r in q:  # the final BA's covariance: how well the tracks fix this frame's rotation (and position)
             if r["frame"] in sd:
                 r["rot_sd_deg"], r["rel_rot_sd_deg"] = sd[r["frame"]]
+            if r["frame"] in csd:
+                r["rel_centre_sd"] = csd[r["frame"]]
         reg = [r["frame"] for r in q if r["registered"]]
         for a, b in zip(reg[:-1], reg[1:]):
             self.pair(a, b)  # consecutive registered frames are judged on their own matches
         warn = chain_warnings(self.poses().detach(), self.Ks, self.sparse_pairs(), reg, self.cfg.warn_min_matches,
-                              names=self.names)
+                              names=self.names, centre_sd=csd, max_centre_sd=self.cfg.warn_max_centre_sd)
         return Result(c2w, self.field, self.log, list(self.train),
                       list(self.test), self.box, self.near, self.far, self.cfg,
                       [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], q, warn, self.keyframes)

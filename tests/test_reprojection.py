@@ -609,6 +609,50 @@ def test_pose_covariance_predicts_the_spread_of_bundle_adjustment():
         assert measured(err_rel[:, k - 1]) == pytest.approx(pred[k]["rel_rot_sd_deg"], rel=0.25)
 
 
+
+def test_centre_sd_predicts_the_spread_of_a_turn_in_place_and_quiets_its_warning():
+    """A camera that only turned (frame 2 stands where frame 1 stood) has no parallax with the frame before, yet the
+    points triangulated from the others fix its position: the final BA's covariance says how well
+    (:func:`centre_sd`, the 1-sigma of each step's centre over the scene's depth), checked against a Monte Carlo
+    reference (the observations drawn again with 0.5 px of noise, solved each time, the free scale fixed to the
+    truth's): each within 25 %.  The no-parallax warning then names frame 2 only where nothing fixes it (frame 2
+    observes nothing: no bound, None)."""
+    from ctnerf_lite.ctnerf import Tracks, bundle_adjust, centre_sd, chain_warnings, pose_covariance, project, se3_exp
+
+    rng = np.random.default_rng(4)
+    K = torch.tensor([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]], dtype=torch.float64)
+    n_pts = 150
+    X = torch.tensor(np.concatenate([rng.uniform(-1.5, 1.5, (n_pts, 2)), rng.uniform(3, 5, (n_pts, 1))], 1))
+    xi = torch.zeros(5, 6, dtype=torch.float64)
+    xi[:, 0] = torch.tensor([0.0, 0.3, 0.3, 0.6, 0.9])  # frame 2 stands where frame 1 stood ...
+    xi[2, 4] = 0.06  # ... and only turns (3.4 deg about y)
+    c2w = se3_exp(xi)
+    f, t = torch.arange(5).repeat_interleave(n_pts), torch.arange(n_pts).repeat(5)
+    uv, _ = project(X[t], c2w[f], K)
+    Ks, obs, sigma, chain = K.expand(5, 3, 3), torch.ones(len(f), dtype=torch.bool), 0.5, [0, 1, 2, 3, 4]
+    T = Tracks(f, uv.float(), t, len(X))
+    depth = float((X[t] - c2w[f, :3, 3]).norm(dim=-1).median())
+    pred = centre_sd(*pose_covariance(T, obs, X, c2w, Ks, 0, sigma), c2w, chain, 0, depth)
+    unseen = centre_sd(*pose_covariance(T, f != 2, X, c2w, Ks, 0, sigma), c2w, chain, 0, depth)
+    assert set(pred) == {1, 2, 3, 4} and unseen[2] is None and unseen[3] is None and unseen[4] > 0
+    draws = []
+    for _ in range(80):
+        Tn = Tracks(f, (uv + torch.tensor(rng.normal(0, sigma, uv.shape))).float(), t, len(X))
+        C = bundle_adjust(Tn, obs, X, c2w, Ks, fixed=0, delta=1e9)[0][:, :3, 3]
+        s = float((C * c2w[:, :3, 3]).sum() / (C * C).sum())  # the free scale, fixed to the truth's
+        draws.append((s * (C[1:] - C[:-1]) - (c2w[1:, :3, 3] - c2w[:-1, :3, 3])).numpy())
+    draws = np.array(draws)  # [80, 4, 3]: each step's centre error
+    for k in chain[1:]:  # measured 0.0030 / 0.0030 / 0.0031 / 0.0035 against 0.0030 / 0.0031 / 0.0032 / 0.0032
+        measured = float(np.sqrt(np.linalg.eigvalsh(np.cov(draws[:, k - 1].T)).max())) / depth
+        assert measured == pytest.approx(pred[k], rel=0.25)
+    uvk = uv.view(5, n_pts, 2)
+    pairs = {(a, a + 1): (uvk[a].float(), uvk[a + 1].float(), torch.ones(n_pts)) for a in range(4)}
+    kinds = [(w["frame"], w["kind"]) for w in chain_warnings(c2w, Ks, pairs, chain)]
+    assert kinds == [(2, "no-parallax")]  # the pair alone cannot tell
+    assert chain_warnings(c2w, Ks, pairs, chain, centre_sd=pred, max_centre_sd=0.01) == []  # the points fix it
+    assert chain_warnings(c2w, Ks, pairs, chain, centre_sd=pred, max_centre_sd=0.001)[0]["frame"] == 2
+    assert [w["frame"] for w in chain_warnings(c2w, Ks, pairs, chain, centre_sd=unseen)] == [2]
+
 def _line_matcher(centres, n_pts=400, seed=0, fov_half=0.6, yaw_deg=0.0, f=120.0, spread=(2.0, 1.5)):
     """Exact matches between cameras at ``centres`` [N,3] looking down +z, camera k turned k * ``yaw_deg`` about y,
     at points 3-5 deep: each pair's matches are the points both see within ``fov_half`` (tan of the half field of

@@ -141,7 +141,8 @@ def load_checkpoint(ck: Path) -> dict:
 def rotation_sd_summary(per: list) -> dict:
     """How firmly the final BA's tracks fix the registered frames' rotations (1-sigma, loosest axis, from the match
     noise alone; :func:`ctnerf_lite.ctnerf.pose_covariance`): the median and largest over frames, to the frame
-    before and to the gauge frame.  {} when the run had no final BA."""
+    before and to the gauge frame, and the same for the frames' positions (:func:`centre_sd_summary`).  {} when the
+    run had no final BA."""
     import numpy as np
 
     reg = [r for r in per if r["registered"] and "rot_sd_deg" in r]
@@ -154,7 +155,21 @@ def rotation_sd_summary(per: list) -> dict:
                                 "unbounded": [r["frame"] for r in reg if r["rot_sd_deg"] is None],
                                 "from": "the final BA's covariance under the tracks' match noise: a lower bound "
                                         "(on the development suite a link's true error is 2-10x it at the median, "
-                                        "single links 10x and more)"}}
+                                        "single links 10x and more)"},
+            **centre_sd_summary(reg)}
+
+
+def centre_sd_summary(reg: list) -> dict:
+    """How firmly the final BA's tracks fix each registered frame's step from the frame before: the median and
+    largest 1-sigma of its centre over the scene's depth (:func:`ctnerf_lite.ctnerf.centre_sd`).  {} without."""
+    import numpy as np
+
+    rel = [r["rel_centre_sd"] for r in reg if r.get("rel_centre_sd") is not None]
+    if not rel:
+        return {}
+    return {"centre_sd": {"relative_median": round(float(np.median(rel)), 6), "relative_max": round(float(max(rel)), 6),
+                          "unbounded": [r["frame"] for r in reg if "rel_centre_sd" in r and r["rel_centre_sd"] is None],
+                          "unit": "share of the scene's median depth (the tracks' points from the cameras)"}}
 
 
 def registration_report(scene, res) -> dict:
@@ -382,6 +397,10 @@ def cmd_run(a) -> int:
         msg += (f"\nthe tracks fix each frame's rotation relative to the one before to +- {rs['relative_median']:.3f} "
                 f"deg (median; largest {rs['relative_max']:.3f}): one sigma of the match noise, a lower bound (on the "
                 f"development suite a link's true error is 2-10x it at the median)")
+        if report.get("centre_sd"):
+            cs = report["centre_sd"]
+            msg += (f"; and its position to +- {100 * cs['relative_median']:.3f} % of the scene's depth (median; "
+                    f"largest {100 * cs['relative_max']:.3f} %)")
     print(msg)
     if scene.c2w is not None and (metrics["align_rot_sd_deg"] or 0) > max(0.5 * metrics["rot_mean_deg"], 0.1):
         print(f"warning: the registered frames' centres fix the Sim(3) alignment's rotation only to +- "

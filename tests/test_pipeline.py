@@ -813,6 +813,7 @@ def test_unregistrable_frame_is_reported_and_left_out(orbit96, tmp_path, capsys)
     assert "rot_sd_deg" not in per[5] and per[0]["rot_sd_deg"] == 0.0  # not in the BA; the gauge frame
     assert all(0 < per[k]["rot_sd_deg"] < 1 and 0 < per[k]["rel_rot_sd_deg"] < 1 for k in (1, 2, 3, 4, 6, 7))
     assert all(0 < per[k]["rel_centre_sd"] < 0.01 for k in (1, 2, 3, 4, 6, 7)), per  # each step's centre, / depth
+    assert rep["centre_sd"]["relative_max"] == max(per[k]["rel_centre_sd"] for k in (1, 2, 3, 4, 6, 7))
     assert rep["rotation_sd_deg"]["relative_max"] == max(per[k]["rel_rot_sd_deg"] for k in (1, 2, 3, 4, 6, 7))
     tj = json.loads((out / "transforms.json").read_text())
     assert len(tj["frames"]) == 7 and all("frame_00005" not in f["file_path"] for f in tj["frames"])

@@ -766,6 +766,20 @@ class Tracks:
     n: int  # number of tracks
 
 
+def _unique_rows(a: np.ndarray):
+    """``np.unique(a, axis=0, return_inverse=True)`` for rows (frame, 64 u, 64 v) of int64 ``a`` [M, 3], packed
+    into one int64 key each (21 bits a field, order kept), which sorts ~20x faster than rows do; rows outside
+    that range take numpy's row-wise path.  -> (unique rows [U, 3], inverse [M])"""
+    off, lim = 1 << 20, 1 << 21
+    if len(a) and a[:, 0].min() >= 0 and a[:, 0].max() < lim and np.abs(a[:, 1:]).max() < off:
+        key = (a[:, 0] << 42) | ((a[:, 1] + off) << 21) | (a[:, 2] + off)
+        uk, inv = np.unique(key, return_inverse=True)
+        rows = np.stack([uk >> 42, ((uk >> 21) & (lim - 1)) - off, (uk & (lim - 1)) - off], 1)
+        return rows, inv.ravel()
+    rows, inv = np.unique(a, axis=0, return_inverse=True)
+    return rows, inv.ravel()
+
+
 def build_tracks(pairs: dict, edges: list, min_len: int = 2) -> Tracks:
     """Chain the verified matches of ``edges`` into tracks (connected components of the match graph).
 
@@ -791,8 +805,7 @@ def build_tracks(pairs: dict, edges: list, min_len: int = 2) -> Tracks:
     if not rows:
         return empty
     allobs = np.concatenate(rows).astype(np.int64)  # [2M, 3]: frame, 64*u, 64*v (pairs' q then p, per edge)
-    uniq, inv = np.unique(allobs, axis=0, return_inverse=True)
-    inv = inv.ravel()
+    uniq, inv = _unique_rows(allobs)
     src, dst, off = [], [], 0
     for m in links:
         src.append(inv[off:off + m])
@@ -803,7 +816,8 @@ def build_tracks(pairs: dict, edges: list, min_len: int = 2) -> Tracks:
     _, label = connected_components(g, directed=False)
     frames = uniq[:, 0]
     n_obs = np.bincount(label)
-    n_frames = np.bincount(np.unique(np.stack([label, frames], 1), axis=0)[:, 0], minlength=len(n_obs))
+    n_frames = np.bincount(np.unique(label * (int(frames.max()) + 1) + frames) // (int(frames.max()) + 1),
+                           minlength=len(n_obs))  # distinct frames per component
     good = (n_obs == n_frames) & (n_obs >= min_len)  # no frame twice; long enough
     keep = good[label]
     new_id = np.cumsum(good) - 1

@@ -237,6 +237,20 @@ def test_build_tracks_merges_pairs_and_drops_conflicts():
     assert build_tracks(pairs, [(0, 1)]).n == 3  # with one edge only, every match is its own track
 
 
+@pytest.mark.parametrize("lo, hi", [(-40, 16 * 64 * 400), (0, 1 << 22)])  # packed keys; too wide: numpy's rows
+def test_unique_rows_equals_numpy_row_unique(lo, hi):
+    from ctnerf_lite.ctnerf import _unique_rows
+
+    rng = np.random.default_rng(3)
+    a = np.stack([rng.integers(0, 300, 5000), rng.integers(lo, hi, 5000), rng.integers(lo, 64 * 300, 5000)], 1)
+    a = np.concatenate([a, a[rng.integers(0, 5000, 2000)]]).astype(np.int64)  # repeated rows, as shared keypoints
+    rows, inv = _unique_rows(a)
+    ref_rows, ref_inv = np.unique(a, axis=0, return_inverse=True)
+    np.testing.assert_array_equal(rows, ref_rows)
+    np.testing.assert_array_equal(inv, ref_inv.ravel())
+    np.testing.assert_array_equal(rows[inv], a)
+
+
 def _scene(n_cams=4, n_pts=200, seed=0):
     from ctnerf_lite.ctnerf import project, se3_exp
 

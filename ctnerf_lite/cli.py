@@ -5,6 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
+CHECKPOINT_MAX_SHARE = 0.1  # at most this share of a run's time goes to writing checkpoint.pt (the end always)
+
 
 class UsageError(Exception):
     """Bad input from the user (exit 2): the message names the option or file and the problem."""
@@ -341,13 +343,24 @@ def cmd_run(a) -> int:
                                upsample_below=cfg.match_upsample_below)
         return q * sx, p * sx, c
 
+    last_write = {"end": 0.0, "took": 0.0}  # when the last checkpoint was written, and how long that took (s)
+
     def checkpoint(state):
+        # A long run's checkpoint grows (300 frames: 70 MB); written after every frame it took a fifth of the
+        # time. So after a frame it is written only once CHECKPOINT_MAX_SHARE of the time since the last write
+        # covers the last write's cost; the finished state always is.
+        since = time.perf_counter() - last_write["end"]
+        if not state["finished"] and last_write["took"] > CHECKPOINT_MAX_SHARE * since:
+            return
+        t_write = time.perf_counter()
         tmp = ck.with_suffix(".tmp")
         state["fingerprint"] = fingerprint
         try:
             torch.save(state, tmp)
             os.replace(tmp, ck)
             write_log(out / "log.jsonl", state["log"])
+            last_write["end"] = time.perf_counter()
+            last_write["took"] = last_write["end"] - t_write
         except (OSError, RuntimeError) as e:  # torch reports a full disk as RuntimeError
             tmp.unlink(missing_ok=True)
             nospace = getattr(e, "errno", None) == 28 or "No space" in str(e) or "file write failed" in str(e)

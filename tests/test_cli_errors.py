@@ -118,3 +118,32 @@ def test_full_disk_while_checkpointing_is_one_line_and_leaves_no_tmp(data, tmp_p
     line = [x for x in err.splitlines() if x.startswith("ctnerf-lite: error:")]
     assert code == 1 and len(line) == 1 and "no space left on the device" in line[0], err
     assert not list(out.glob("*.tmp"))
+
+
+@pytest.mark.parametrize("share, every_frame", [(1e9, True), (1e-9, False)])
+def test_checkpoint_writes_are_held_to_their_share_of_the_run(data, tmp_path, capsys, monkeypatch, share, every_frame):
+    """A write that costs more than CHECKPOINT_MAX_SHARE of the time since the last one is skipped after a frame,
+    never at the end: the finished checkpoint resumes as finished.  With a huge share every frame is written."""
+    import torch
+
+    import ctnerf_lite.cli as cli
+
+    real, states = torch.save, []
+
+    def save(obj, f, *a, **k):
+        states.append((obj["done_frames"], obj["finished"]))
+        real(obj, f, *a, **k)
+
+    monkeypatch.setattr(torch, "save", save)
+    monkeypatch.setattr(cli, "CHECKPOINT_MAX_SHARE", share)
+    out = tmp_path / "out"
+    code, err = _run(capsys, data, "--out", out, *FAST)
+    assert code == 0, err
+    assert states[-1][1] and not any(fin for _, fin in states[:-1])  # the finished state, written once, last
+    if every_frame:
+        assert len(states) >= 4 and len({d for d, _ in states}) >= 3, states
+    else:  # only the first write (nothing to weigh it against yet) and the finished one
+        assert len(states) == 2, states
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["finished"]
+    assert main(["run", str(data), "--out", str(out), "--resume", *FAST]) == 0
+    assert "finished" in capsys.readouterr().out

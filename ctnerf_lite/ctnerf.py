@@ -816,8 +816,8 @@ def build_tracks(pairs: dict, edges: list, min_len: int = 2) -> Tracks:
     _, label = connected_components(g, directed=False)
     frames = uniq[:, 0]
     n_obs = np.bincount(label)
-    n_frames = np.bincount(np.unique(label * (int(frames.max()) + 1) + frames) // (int(frames.max()) + 1),
-                           minlength=len(n_obs))  # distinct frames per component
+    nf = int(frames.max()) + 1
+    n_frames = np.bincount(np.unique(label * nf + frames) // nf, minlength=len(n_obs))  # distinct frames a component
     good = (n_obs == n_frames) & (n_obs >= min_len)  # no frame twice; long enough
     keep = good[label]
     new_id = np.cumsum(good) - 1

@@ -274,6 +274,15 @@ class Config:
     the tracks of the optimisation's edges, triangulated within track_max_px) splits the reconstruction into parts
     whose relative scale nothing fixes; only the longest part counts as registered
     (:func:`ctnerf_lite.ctnerf.scale_check`; 0 = off)."""
+    twoview_max_ratio: float = 3.0
+    """In the final verdict, an edge whose matches' median epipolar error under the poses is above this many times
+    their error under their own essential matrix disagrees; where twoview_run_share of the edges disagree the
+    reconstruction is wrong as a whole, else a frame fails when half of its edges do
+    (:func:`ctnerf_lite.ctnerf.twoview_check`; 0 = off)."""
+    twoview_min_px: float = 0.1
+    """... and only when it is also at least this much (px) above it (near-noiseless matches)."""
+    twoview_run_share: float = 0.25
+    """... the share of disagreeing edges at which the whole reconstruction fails."""
     mv_check: bool = True
     """Beyond the paper: judge the frames that pass the pairwise check again as one reconstruction, by multi-view
     tracks (leave-one-out reprojection; :func:`ctnerf_lite.ctnerf.multiview_check`)."""
@@ -386,7 +395,8 @@ RANGES = {
     "keyframe_max_gap": (1, 1 << 16),
     "quality_min_matches": (0, 1 << 24), "link_min_matches": (0, 1 << 24), "false_match_share": (0, 1),
     "quality_max_sampson_px": (0, INF),
-    "mv_max_median_px": (0, INF),
+    "mv_max_median_px": (0, INF), "twoview_max_ratio": (0, INF), "twoview_min_px": (0, INF),
+    "twoview_run_share": (0, 1),
     "mv_min_inlier_share": (0, 1), "link_contest_px": (0, INF), "min_parallax_deg": (0, 180), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),
     "warn_min_matches": (0, 1 << 24), "warn_max_centre_sd": (0, INF), "defer_retry_every": (1, 1 << 16),

@@ -1456,8 +1456,32 @@ def _normalised(x: np.ndarray, K: np.ndarray) -> np.ndarray:
     return (np.concatenate([x, np.ones((len(x), 1))], 1) @ np.linalg.inv(K).T)[:, :2]
 
 
+ESSENTIAL_FITS = ((1.0, "USAC_MAGSAC"), (1.0, "USAC_ACCURATE"), (0.5, "USAC_MAGSAC"), (0.5, "USAC_ACCURATE"),
+                  (0.25, "USAC_MAGSAC"), (0.25, "USAC_ACCURATE"))
+"""The essential-matrix fits :func:`essential_init` chooses from: (threshold px, OpenCV USAC method)."""
+
+
+def _essential_sampson_px(E: np.ndarray, a: np.ndarray, b: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Sampson distance (px) of matches a <-> b [M,2] (one camera K) to essential matrix E.  -> [M]."""
+    Ki = np.linalg.inv(K)
+    F = Ki.T @ E @ Ki
+    x1, x2 = np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))]
+    Fx1, Ftx2 = x1 @ F.T, x2 @ F
+    num = (x2 * Fx1).sum(1)
+    return np.abs(num) / np.sqrt(Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2 + 1e-30)
+
+
 def essential_init(q, p, K: np.ndarray, K2: np.ndarray | None = None):
-    """Relative pose of camera 2 in camera 1's frame from matches (USAC_MAGSAC essential matrix).
+    """Relative pose of camera 2 in camera 1's frame from matches: the essential matrix of :data:`ESSENTIAL_FITS`
+    (OpenCV USAC at 1, 0.5 and 0.25 px) whose median Sampson error over all the matches is lowest, its pose the
+    one that puts the 1 px inliers in front of both cameras.
+
+    One fit at 1 px is not enough where the matches are far more precise than that: every model within 1 px of
+    them is 'all inliers', and on a short baseline ahead at a near-plane the wrong one wins (measured on the start of a
+    forward walk, synth_walk_start: pairs 0-6, 6-9, 9-13, 13-18 came out 2.2-3.6 deg and 78-85 deg off in
+    rotation and baseline direction at a median 0.09-0.14 px, where the true poses sit at 0.05 px; the tighter
+    fits find them, 0.02-0.05 deg and 1-2 deg off).  Over the development suite's first pairs the choice also
+    halves the median rotation error on real data (lego_orbit 1.14 -> 0.35 deg, dtu_scan24 0.43 -> 0.28 deg).
 
     K: camera 1's intrinsics, K2 camera 2's (default K).  Returns (c2w_2 [4,4] with unit baseline, median
     triangulated depth in camera 1, inliers, the triangulated points [M,3] in camera 1's frame) or None.
@@ -1467,19 +1491,29 @@ def essential_init(q, p, K: np.ndarray, K2: np.ndarray | None = None):
     if len(q) < 8:
         return None
     # q, p and K share the +0.5 pixel-centre convention; OpenCV's geometry needs only that they agree.  With two
-    # cameras the points are normalised by their own K and the 1 px threshold by the mean focal length.
+    # cameras the points are normalised by their own K and the thresholds by the mean focal length.
     a, b = np.ascontiguousarray(q, np.float64), np.ascontiguousarray(p, np.float64)
     if K2 is not None and not np.allclose(K, K2):
         f = float(np.mean([K[0, 0], K[1, 1], K2[0, 0], K2[1, 1]]))
         a, b = _normalised(a, K) * f, _normalised(b, K2) * f
         K = np.array([[f, 0, 0], [0, f, 0], [0, 0, 1.0]])
-    try:
-        E, inl = cv2.findEssentialMat(a, b, K, cv2.USAC_MAGSAC, 0.999, 1.0)
-    except cv2.error:  # USAC's assertion on some near-planar sets (:func:`ctnerf_lite.matchers.find_fundamental`)
-        E, inl = cv2.findEssentialMat(a, b, K, cv2.RANSAC, 0.999, 1.0)
-    if E is None or E.shape != (3, 3):
+    best = None
+    for px, method in ESSENTIAL_FITS:
+        try:
+            E, _ = cv2.findEssentialMat(a, b, K, getattr(cv2, method), 0.999, px)
+        except cv2.error:  # USAC's assertion on some near-planar sets (:func:`ctnerf_lite.matchers.find_fundamental`)
+            E, _ = cv2.findEssentialMat(a, b, K, cv2.RANSAC, 0.999, px)
+        if E is None or E.shape != (3, 3):  # (several solutions come stacked [3k,3]: the first is the fit's)
+            E = E[:3] if E is not None and E.shape[0] > 3 and E.shape[1] == 3 else None
+        if E is None:
+            continue
+        d = _essential_sampson_px(E, a, b, K)
+        if best is None or np.median(d) < best[0]:
+            best = (float(np.median(d)), E, d)
+    if best is None:
         return None
-    n, R, t, mask = cv2.recoverPose(E, a, b, K, mask=inl.copy())
+    _, E, d = best
+    n, R, t, mask = cv2.recoverPose(E, a, b, K, mask=(d < ESSENTIAL_FITS[0][0]).astype(np.uint8)[:, None])
     m = mask.ravel() > 0
     if n < 8:
         return None
@@ -1895,13 +1929,15 @@ def link_contest_px(cfg) -> float:
     return cfg.link_contest_px if cfg.link_check else 0.0
 
 
-def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, rejected=(), final: bool = True) -> list:
+def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, rejected=(), final: bool = True,
+                       twoview_cache: dict | None = None) -> list:
     """The registration verdict of ``frames``: :func:`frame_quality` on the sparse matches of ``edges``
     (cfg.quality_min_matches, cfg.quality_max_sampson_px), then :func:`connected_check` (far links with fewer than
     cfg.link_min_matches matches, and with cfg.link_check links whose own matches are beyond
     cfg.quality_max_sampson_px, join no parts in the ``final`` verdict only), then :func:`multiview_check` over
     the sparse pairs that were not ``rejected`` (cfg.mv_*), and in the ``final`` verdict :func:`parallax_check`
-    (cfg.min_parallax_deg).  -> the records."""
+    (cfg.min_parallax_deg), :func:`scale_check` and :func:`twoview_check` (cfg.twoview_*; ``twoview_cache`` keeps
+    its per-pair fits between calls), then the parts again.  -> the records."""
     recs = frame_quality(c2w, Ks, sparse, edges, frames, cfg.quality_max_sampson_px, cfg.quality_min_matches)
     recs = connected_check(recs, cfg.link_min_matches if final else 0, link_max_px=link_max_px(cfg) if final else 0.0,
                            contest_px=link_contest_px(cfg) if final else 0.0)
@@ -1910,7 +1946,88 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     if not final:
         return recs
     recs = parallax_check(recs, c2w, Ks, kept, cfg.min_parallax_deg)
-    return scale_check(recs, c2w, Ks, kept, edges, cfg.scale_min_tracks, cfg.track_max_px)
+    recs = scale_check(recs, c2w, Ks, kept, edges, cfg.scale_min_tracks, cfg.track_max_px)
+    n_ok = sum(r["registered"] for r in recs)
+    recs = twoview_check(recs, Ks, sparse, cfg.twoview_max_ratio, cfg.twoview_min_px, cfg.twoview_run_share,
+                         twoview_cache)
+    if sum(r["registered"] for r in recs) == n_ok:
+        return recs
+    return connected_check(recs, cfg.link_min_matches, link_max_px=link_max_px(cfg), contest_px=link_contest_px(cfg))
+
+
+def twoview_residual_px(q: torch.Tensor, p: torch.Tensor, K1: torch.Tensor, K2: torch.Tensor) -> float | None:
+    """The median Sampson distance (px) of matches q <-> p [M,2] to their own best two-view geometry: the essential
+    matrix fitted to them alone (:func:`essential_init`), the floor that any pair of poses can reach on them.
+    -> px, or None where the pair has no two-view solution."""
+    r = essential_init(q.numpy(), p.numpy(), K1.numpy(), K2.numpy())
+    if r is None:
+        return None
+    rel = torch.as_tensor(r[0], dtype=torch.float32)
+    with torch.no_grad():
+        return float(sampson_px(q.float(), p.float(), torch.eye(4), rel, K1.float(), K2.float()).median())
+
+
+def twoview_check(recs: list, Ks, pairs: dict, ratio: float, min_px: float, run_share: float = 0.5,
+                  cache: dict | None = None) -> list:
+    """Do the poses explain each match set as well as its own two-view geometry does?  An edge *disagrees* when the
+    median Sampson error of its matches under the final poses (the record's ``edge_sampson_px``) is above ``ratio``
+    times, and ``min_px`` above, the same matches' error under the essential matrix fitted to them alone
+    (:func:`twoview_residual_px`).  Poses in the right basin sit near that floor on every edge (their errors are
+    the matches' noise); poses in a wrong one can fit every near pair and still miss the far ones, their error
+    growing with the baseline.  Where ``run_share`` of the registered frames' edges disagree the reconstruction is
+    wrong as a whole and no frame counts as registered; otherwise a frame fails alone when half of its edges do.
+
+    Measured on the first 40 frames of a forward walk that starts slowly towards a wall (synth_walk_start): 40 of 40
+    passed every other check at 174 deg; frame 0's matches with frame 39 sit at 0.58 px under the poses, 0.05 px
+    under their own essential matrix and 0.05 px under the true poses.  ``ratio`` 0: off.  ``cache``: {(i, j):
+    floor px} kept between calls.  recs: :func:`frame_quality` records (updated and returned)."""
+    if ratio <= 0:
+        return recs
+    cache = {} if cache is None else cache
+    Ks = torch.as_tensor(np.asarray(Ks))
+    ok = {r["frame"] for r in recs if r["registered"]}
+    bad, seen = {}, {}  # (i, j) -> (pose px, floor px) of the disagreeing edges; every judged edge
+    for r in recs:
+        if not r["registered"]:
+            continue
+        floors = []
+        for e, px in zip(r["edges"], r["edge_sampson_px"]):
+            key = (min(r["frame"], e), max(r["frame"], e))
+            if key not in cache:
+                q, p, _ = pairs[key]
+                cache[key] = twoview_residual_px(q, p, Ks[key[0]], Ks[key[1]]) if len(q) >= 8 else None
+            f = cache[key]
+            floors.append(None if f is None else round(f, 3))
+            if f is None or e not in ok:
+                continue
+            seen[key] = (px, f)
+            if px > ratio * f and px - f > min_px:
+                bad[key] = (px, f)
+        r["edge_twoview_px"] = floors  # per edge: its matches' error under their own essential matrix
+    if not bad:
+        return recs
+
+    def worst(keys):
+        k = max(keys, key=lambda k: bad[k][0] - bad[k][1])
+        return f"{k[0]}-{k[1]}: {bad[k][0]:.2f} px against {bad[k][1]:.2f} px"
+
+    whole = len(bad) >= run_share * len(seen)
+    for r in recs:
+        if not r["registered"]:
+            continue
+        mine = [k for k in bad if r["frame"] in k and k[0] in ok and k[1] in ok]
+        n = sum(1 for k in seen if r["frame"] in k)
+        if whole:
+            r.update(registered=False, reason=(
+                f"the reconstruction is inconsistent: its poses explain {len(bad)} of its {len(seen)} match sets "
+                f"more than {ratio:g}x worse than the sets' own two-view geometry does (worst {worst(bad)}), a "
+                f"wrong solution that nearby frames agree on (a slow start, a plane ahead) "
+                f"(--set twoview_max_ratio=0 keeps it)"))
+        elif mine and 2 * len(mine) >= n:
+            r.update(registered=False, reason=(
+                f"pose inconsistent with {len(mine)} of its {n} match sets: more than {ratio:g}x their own "
+                f"two-view geometry's error (worst {worst(mine)})"))
+    return recs
 
 
 REREGISTERED = "re-registered at the end"  # what :meth:`Optimiser.reregister` writes into a frame's init_info
@@ -3275,8 +3392,10 @@ class Optimiser:
             edges = [(a, b) for a, b in zip(frames[:-1], frames[1:])]
             for a, b in edges:
                 self.pair(a, b)
+        if not hasattr(self, "twoview_cache"):
+            self.twoview_cache = {}  # (i, j) -> their matches' own two-view error (px), fitted once
         recs = judge_registration(self.poses().detach(), self.Ks, self.sparse_pairs(), edges, frames, self.cfg,
-                                  self.rejected, final)
+                                  self.rejected, final, self.twoview_cache)
         recs += [{"frame": int(k), "matches": int(sum(self.n_sparse(a, k) for a in self.active)), "edges": [],
                   "registered": False, "reason": f"deferred and never registered: {why}"}
                  for k, why in self.deferred.items()]

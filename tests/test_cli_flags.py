@@ -18,10 +18,10 @@ from data_tools.synth import write_synthetic
 
 FAST = ["--preset", "smoke", "--set=beta_init=20", "--set=beta_track=3", "--set=beta_window=3",
         "--set=beta_global=3", "--set=beta_post=5", "--set=batch_rays=64", "--set=n_samples=8",
-        # a 64x48 toy scene has too few matches for the registration checks (pairwise, multi-view and one-scale,
-        # each tested on its own); the flags are what is tested here
+        # a 64x48 toy scene has too few matches for the registration checks (pairwise, multi-view, one-scale and
+        # two-view, each tested on its own); the flags are what is tested here
         "--set=quality_min_matches=0", "--set=quality_max_sampson_px=1e9", "--set=defer=false",
-        "--set=mv_check=false", "--set=scale_min_tracks=0",
+        "--set=mv_check=false", "--set=scale_min_tracks=0", "--set=twoview_max_ratio=0",
         "--set=polish_field_iters=5"]  # the final BA's field refit (100 by default) would be most of the iterations
 
 

@@ -456,7 +456,8 @@ def test_cli_run_contract(tmp_path, capsys):
     # contract here is the files, so the checks (and the deferral that uses them) are switched off
     args += [f"--set={k}={v}" for k, v in TINY.items()] + ["--set=quality_min_matches=0",
                                                            "--set=quality_max_sampson_px=1e9", "--set=defer=false",
-                                                           "--set=mv_check=false", "--set=scale_min_tracks=0"]
+                                                           "--set=mv_check=false", "--set=scale_min_tracks=0",
+                                                           "--set=twoview_max_ratio=0"]
     assert main(args) == 0
     for f in ("transforms.json", "checkpoint.pt", "log.jsonl", "config.json", "metrics.json"):
         assert (out / f).is_file(), f
@@ -517,23 +518,61 @@ def test_pose_inits_recover_a_known_pose():
 
 
 def test_essential_init_where_usac_raises_uses_ransac(monkeypatch):
-    """OpenCV's USAC can stop on an assertion for a near-planar match set (tests/test_matchers.py); there the
-    essential matrix comes from classic RANSAC at the same threshold, and the known pose is still recovered."""
+    """OpenCV's USAC can stop on an assertion for a near-planar match set (tests/test_matchers.py); there each
+    essential-matrix fit comes from classic RANSAC at the same threshold, and the known pose is still recovered."""
     import cv2
+
+    from ctnerf_lite.ctnerf import ESSENTIAL_FITS
 
     K, X, q, p, c2w, rng = _points_and_view()
     real, calls = cv2.findEssentialMat, []
 
-    def usac_raises(a, b, K_, method, *args):
-        calls.append(method)
-        if method == cv2.USAC_MAGSAC:
+    def usac_raises(a, b, K_, method, prob, px):
+        calls.append((method, px))
+        if method != cv2.RANSAC:
             raise cv2.error("setModelParameters: !model.empty()")
-        return real(a, b, K_, method, *args)
+        return real(a, b, K_, method, prob, px)
 
     monkeypatch.setattr(cv2, "findEssentialMat", usac_raises)
     rel, _, n_inl, _ = essential_init(q, p + rng.normal(0, 0.2, p.shape), K)
-    assert calls == [cv2.USAC_MAGSAC, cv2.RANSAC]
+    assert calls == [c for px, m in ESSENTIAL_FITS for c in ((getattr(cv2, m), px), (cv2.RANSAC, px))]
     assert rotation_error_deg(rel[:3, :3], c2w[:3, :3]) < 0.3 and n_inl >= 0.9 * len(X)
+
+
+def test_essential_init_on_a_slow_start_towards_a_wall_finds_the_precise_fit(monkeypatch):
+    """Frames 0 and 6 of synth_walk_start (a forward walk that starts slowly, a wall ahead): SIFT's matches sit
+    0.05 px from the true epipolar lines, so every model within 1 px of them counts them all as inliers, and the
+    single 1 px fit the project used came out 3.6 deg and ~80 deg off in rotation and baseline direction (at
+    0.11 px).  The choice among tighter fits by median Sampson error recovers the pose."""
+    import ctnerf_lite.ctnerf as C
+    from ctnerf_lite.matchers import match_sift
+    from data_tools.synth import intrinsics, render, scene_spec, trajectory
+
+    spec = scene_spec("room", 32)
+    c2w = trajectory("walk", 300, 32, spec)[[0, 6]]
+    K = intrinsics(160, 120)
+    (img0, _), (img6, _) = (render(K, P, 160, 120, 3, spec) for P in c2w)
+    q, p, _ = match_sift(img0, img6)
+    rel = np.linalg.inv(c2w[0]) @ c2w[1]
+
+    def errors(r):  # -> (rotation deg, baseline direction deg, median Sampson px)
+        t = r[0][:3, 3] @ rel[:3, 3] / np.linalg.norm(rel[:3, 3])
+        d = C._essential_sampson_px(_E(r[0]), q, p, K)
+        return rotation_error_deg(r[0][:3, :3], rel[:3, :3]), np.degrees(np.arccos(np.clip(t, -1, 1))), np.median(d)
+
+    rot, base, px = errors(essential_init(q, p, K))
+    assert rot < 0.2 and base < 5 and px < 0.07, (rot, base, px)  # measured 0.01 deg, 1 deg, 0.05 px
+    monkeypatch.setattr(C, "ESSENTIAL_FITS", C.ESSENTIAL_FITS[:1])  # the single 1 px fit
+    rot1, base1, px1 = errors(essential_init(q, p, K))
+    assert rot1 > 1 and base1 > 30 and px1 > 1.5 * px, (rot1, base1, px1)  # measured 3.6 deg, 79 deg, 0.11 px
+
+
+def _E(c2w: np.ndarray) -> np.ndarray:
+    """The essential matrix x2^T E x1 = 0 of camera 2 at c2w [4,4] in camera 1's frame."""
+    R, C = c2w[:3, :3], c2w[:3, 3]
+    t = -R.T @ C  # world (camera 1) -> camera 2: x2 = R^T x1 + t
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return tx @ R.T
 
 
 def test_translation_given_rotation_recovers_the_baseline_direction():

@@ -556,6 +556,76 @@ def test_scale_check_splits_where_no_track_spans_a_frame(cut):
     assert all(r["registered"] for r in scale_check([dict(r) for r in recs], est, Ks, pairs, list(pairs), 0))
 
 
+def _walk(n=12, n_pts=500, seed=6, noise_px=0.05, reach=4):
+    """n cameras walking 0.15 apart along +z (forward) through points 4-9 ahead, slightly turning; matches between
+    frames up to ``reach`` apart (the points both see), exact projections plus ``noise_px`` Gaussian noise.
+    -> (true c2w [n,4,4] float64, Ks [n,3,3], pairs {(i, j): (q, p, conf)})."""
+    from ctnerf_lite.ctnerf import project, so3_exp
+
+    rng = np.random.default_rng(seed)
+    K = torch.tensor([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]], dtype=torch.float64)
+    X = torch.tensor(np.concatenate([rng.uniform(-3, 3, (n_pts, 1)), rng.uniform(-2, 2, (n_pts, 1)),
+                                     rng.uniform(4, 9, (n_pts, 1))], 1))
+    c2w = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    c2w[:, :3, :3] = so3_exp(torch.tensor([[0.0, 0.01 * k, 0.0] for k in range(n)], dtype=torch.float64))
+    c2w[:, 2, 3] = torch.arange(n, dtype=torch.float64) * 0.15
+    pairs = {}
+    for i in range(n):
+        for j in range(i + 1, min(n, i + reach + 1)):
+            m = len(X)
+            q, zq = project(X, c2w[i].expand(m, 4, 4), K.expand(m, 3, 3))
+            p, zp = project(X, c2w[j].expand(m, 4, 4), K.expand(m, 3, 3))
+            ok = (zq > 0) & (zp > 0) & (q.abs() < 200).all(1) & (p.abs() < 200).all(1)
+            ok &= (q[:, 0] > 0) & (q[:, 0] < 160) & (q[:, 1] > 0) & (q[:, 1] < 120)
+            ok &= (p[:, 0] > 0) & (p[:, 0] < 160) & (p[:, 1] > 0) & (p[:, 1] < 120)
+            q = q[ok] + torch.as_tensor(rng.normal(0, noise_px, (int(ok.sum()), 2)))
+            p = p[ok] + torch.as_tensor(rng.normal(0, noise_px, (int(ok.sum()), 2)))
+            pairs[(i, j)] = (q.float(), p.float(), torch.ones(len(q)))
+    return c2w, K.expand(n, 3, 3).clone(), pairs
+
+
+@pytest.mark.parametrize("case", ["true", "drift", "one frame off"])
+def test_twoview_check_fails_poses_that_fit_near_pairs_and_miss_far_ones(case):
+    """A forward walk with 0.05 px match noise, each frame matched with the 6 on either side.  The true poses
+    explain every pair as well as the pair's own essential matrix does (ratio near 1): all pass.  'drift': each
+    camera turned 0.057 deg further than the one before, so a pair k frames apart is k x 0.057 deg off: every
+    frame passes the pairwise check (median error within 0.5 px), yet the far pairs sit several times above their
+    own two-view floor and the whole reconstruction fails.  'one frame off': frame 5 turned 0.5 deg; it fails
+    alone, the rest pass.  Ratio 0: off."""
+    from ctnerf_lite.ctnerf import frame_quality, so3_exp, twoview_check
+
+    truth, Ks, pairs = _walk(reach=6)
+    est = truth.clone()
+    if case == "drift":
+        for k in range(len(est)):
+            est[k, :3, :3] = est[k, :3, :3] @ so3_exp(torch.tensor([0.001 * k, 0.0, 0.0], dtype=torch.float64))
+    elif case == "one frame off":
+        est[5, :3, :3] = est[5, :3, :3] @ so3_exp(torch.tensor([0.0, 0.0087, 0.0], dtype=torch.float64))
+    frames = list(range(len(est)))
+
+    def judge(ratio):
+        recs = frame_quality(est.float(), Ks.float(), pairs, list(pairs), frames, 0.5, 50)
+        assert all(r["registered"] for r in recs), [(r["frame"], r["reason"]) for r in recs]  # pairwise: all pass
+        return twoview_check(recs, Ks.float(), pairs, ratio, 0.1, 0.25)
+
+    recs = judge(3.0)
+    reg = [r["frame"] for r in recs if r["registered"]]
+    floor = [f for r in recs for f in r["edge_twoview_px"]]
+    assert 0.02 < min(floor) and max(floor) < 0.1, floor  # each pair's own geometry: at its noise
+    if case == "true":
+        assert reg == frames
+        worst = max(px / f for r in recs for px, f in zip(r["edge_sampson_px"], r["edge_twoview_px"]))
+        assert worst < 1.5, worst
+    elif case == "drift":
+        assert reg == [] and all(r["reason"].startswith("the reconstruction is inconsistent") for r in recs), recs[0]
+        near = [px for r in recs for e, px in zip(r["edges"], r["edge_sampson_px"]) if abs(e - r["frame"]) == 1]
+        assert max(near) < 0.15, near  # the neighbours alone see nothing
+    else:
+        assert reg == [k for k in frames if k != 5], [(r["frame"], r["reason"]) for r in recs]
+        assert recs[5]["reason"].startswith("pose inconsistent with 11 of its 11 match sets"), recs[5]["reason"]
+    assert [r["frame"] for r in judge(0.0) if r["registered"]] == frames
+
+
 def test_bundle_adjust_stops_once_the_poses_stand_still_at_the_same_minimum():
     """With a Huber threshold far below the noise (an L1-like cost) the relative-gain rule lets the solve run on
     while the poses barely move; the still rule stops it earlier, as near the same minimum as its tolerance says."""

@@ -1967,7 +1967,7 @@ def twoview_residual_px(q: torch.Tensor, p: torch.Tensor, K1: torch.Tensor, K2: 
         return float(sampson_px(q.float(), p.float(), torch.eye(4), rel, K1.float(), K2.float()).median())
 
 
-def twoview_check(recs: list, Ks, pairs: dict, ratio: float, min_px: float, run_share: float = 0.5,
+def twoview_check(recs: list, Ks, pairs: dict, ratio: float, min_px: float, run_share: float = 0.25,
                   cache: dict | None = None) -> list:
     """Do the poses explain each match set as well as its own two-view geometry does?  An edge *disagrees* when the
     median Sampson error of its matches under the final poses (the record's ``edge_sampson_px``) is above ``ratio``
@@ -2015,7 +2015,7 @@ def twoview_check(recs: list, Ks, pairs: dict, ratio: float, min_px: float, run_
     for r in recs:
         if not r["registered"]:
             continue
-        mine = [k for k in bad if r["frame"] in k and k[0] in ok and k[1] in ok]
+        mine = [k for k in bad if r["frame"] in k]  # (bad holds only edges between registered frames)
         n = sum(1 for k in seen if r["frame"] in k)
         if whole:
             r.update(registered=False, reason=(
@@ -2175,6 +2175,7 @@ class Optimiser:
         self.judge: dict = {}  # (i, j) -> its SIFT matches, what the checks judge by when cfg.matcher is 'dense'
         self.edges: list = []  # [(i, j)] used in the reprojection loss
         self.rejected: dict = {}  # (i, j) -> median Sampson px: edges dropped as false match sets (prune_edges)
+        self.twoview_cache: dict = {}  # (i, j) -> their matches' own two-view error (px), fitted once (quality)
         self.test_edges: list = []  # edges from held-out frames to training frames (test-time posing only)
         self.init_info: dict = {}  # frame -> how its pose was started
         self.rel_rot: dict = {}  # (a, b) -> the edge's essential-matrix relative rotation [3,3] (or None)
@@ -3392,8 +3393,6 @@ class Optimiser:
             edges = [(a, b) for a, b in zip(frames[:-1], frames[1:])]
             for a, b in edges:
                 self.pair(a, b)
-        if not hasattr(self, "twoview_cache"):
-            self.twoview_cache = {}  # (i, j) -> their matches' own two-view error (px), fitted once
         recs = judge_registration(self.poses().detach(), self.Ks, self.sparse_pairs(), edges, frames, self.cfg,
                                   self.rejected, final, self.twoview_cache)
         recs += [{"frame": int(k), "matches": int(sum(self.n_sparse(a, k) for a in self.active)), "edges": [],

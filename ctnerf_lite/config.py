@@ -265,10 +265,11 @@ class Config:
     """In the final verdict, when at least this share of the verified match sets was dropped as disagreeing with
     the poses (repetitive texture or a symmetric scene) and any frame failed, the frames re-registration placed at
     the end do not count as registered (:func:`ctnerf_lite.ctnerf.false_match_check`; 0 = never)."""
-    min_parallax_deg: float = 2.0
-    """In the final verdict, the reconstruction cannot be verified, and fails, when its tracks' points are
-    triangulated at a median angle below this (deg) while some of them do have parallax: then no check sees a wrong
-    translation or scale (:func:`ctnerf_lite.ctnerf.parallax_check`; 0 = off)."""
+    verify_turn_deg: float = 10.0
+    """In the final verdict, the reconstruction cannot be verified, and fails, when its poses with every step's
+    direction of travel turned by this much (deg) would still pass the two-view check (fewer than twoview_run_share
+    of the edges disagreeing at twoview_max_ratio, twoview_min_px): too little parallax against the matches' noise
+    (:func:`ctnerf_lite.ctnerf.parallax_check`; 0 = off)."""
     scale_min_tracks: int = 3
     """In the final verdict, a registered frame that fewer than this many tracks span (seen both before and after it;
     the tracks of the optimisation's edges, triangulated within track_max_px) splits the reconstruction into parts
@@ -397,7 +398,7 @@ RANGES = {
     "quality_max_sampson_px": (0, INF),
     "mv_max_median_px": (0, INF), "twoview_max_ratio": (0, INF), "twoview_min_px": (0, INF),
     "twoview_run_share": (0, 1),
-    "mv_min_inlier_share": (0, 1), "link_contest_px": (0, INF), "min_parallax_deg": (0, 180), "mv_frame_px": (0, INF),
+    "mv_min_inlier_share": (0, 1), "link_contest_px": (0, INF), "verify_turn_deg": (0, 90), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),
     "warn_min_matches": (0, 1 << 24), "warn_max_centre_sd": (0, INF), "defer_retry_every": (1, 1 << 16),
     "dense_below": (0, 1 << 24),

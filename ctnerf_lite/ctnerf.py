@@ -1051,43 +1051,6 @@ def scale_check(recs: list, c2w, Ks, pairs: dict, edges: list, min_tracks: int, 
     return recs
 
 
-def parallax_check(recs: list, c2w, Ks, pairs: dict, min_deg: float) -> list:
-    """Can the reconstruction be verified at all?  The epipolar and multi-view checks see a wrong translation or
-    scale only through parallax: when the tracks over the registered frames are triangulated at a median angle
-    below ``min_deg`` (deg), they pass any such error, so no frame counts as registered.  Where (almost) nothing
-    has parallax (fewer than MV_MIN_OBS tracks at 1 deg or more: identical frames, a pan on a tripod), the
-    positions are left to :func:`chain_warnings`' no-parallax warning instead.
-
-    Measured on a video-like probe (a room orbit at 0.5 deg steps, 30 frames): 30 of 30 passed every check with the
-    chain's scale broken at frames 12-14 (relative rotations 2.4 deg off, COLMAP 0.24 deg), its tracks at a median
-    1.4 deg; on the 59 runs kept from the suite and its held-out seeds the lowest median is 4.6 deg (llff_fern).
-    recs: :func:`frame_quality` records (updated and returned)."""
-    ok = [r["frame"] for r in recs if r["registered"]]
-    if min_deg <= 0 or len(ok) < 3:
-        return recs
-    edges = [k for k in pairs if k[0] in ok and k[1] in ok]
-    T = build_tracks(pairs, edges)
-    if T.n == 0:
-        return recs
-    c2w = torch.nan_to_num(c2w.detach().double())
-    _, valid, angle = triangulate_tracks(T, c2w, torch.as_tensor(np.asarray(Ks)).double(), ok, min_angle_deg=0.0,
-                                         return_angle=True)
-    a = angle[valid].double()
-    if int((a >= 1.0).sum()) < MV_MIN_OBS:
-        return recs
-    med = float(a.median())
-    if med >= min_deg:
-        return recs
-    for r in recs:
-        if r["registered"]:
-            r.update(registered=False, reason=f"the reconstruction cannot be verified: its {len(a)} tracks are "
-                                              f"triangulated at a median angle of {med:.1f} deg (< {min_deg:g}), "
-                                              f"too little parallax for any check to see a wrong translation or "
-                                              f"scale (the camera moves too little: with keyframes at a wider "
-                                              f"keyframe_min_deg, or --stride, its steps widen)")
-    return recs
-
-
 def huber(r: torch.Tensor, delta: float) -> torch.Tensor:
     """Huber's robust cost of residual norms r (pixels): r^2 / 2 below delta, delta (r - delta / 2) above."""
     return torch.where(r < delta, 0.5 * r**2, delta * (r - 0.5 * delta))
@@ -1935,9 +1898,9 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     (cfg.quality_min_matches, cfg.quality_max_sampson_px), then :func:`connected_check` (far links with fewer than
     cfg.link_min_matches matches, and with cfg.link_check links whose own matches are beyond
     cfg.quality_max_sampson_px, join no parts in the ``final`` verdict only), then :func:`multiview_check` over
-    the sparse pairs that were not ``rejected`` (cfg.mv_*), and in the ``final`` verdict :func:`parallax_check`
-    (cfg.min_parallax_deg), :func:`scale_check` and :func:`twoview_check` (cfg.twoview_*; ``twoview_cache`` keeps
-    its per-pair fits between calls), then the parts again.  -> the records."""
+    the sparse pairs that were not ``rejected`` (cfg.mv_*), and in the ``final`` verdict :func:`scale_check`,
+    :func:`twoview_check` (cfg.twoview_*; ``twoview_cache`` keeps its per-pair fits between calls) and
+    :func:`parallax_check` (cfg.verify_turn_deg), then the parts again.  -> the records."""
     recs = frame_quality(c2w, Ks, sparse, edges, frames, cfg.quality_max_sampson_px, cfg.quality_min_matches)
     recs = connected_check(recs, cfg.link_min_matches if final else 0, link_max_px=link_max_px(cfg) if final else 0.0,
                            contest_px=link_contest_px(cfg) if final else 0.0)
@@ -1945,11 +1908,12 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     recs = multiview_check(recs, c2w, Ks, kept, cfg)
     if not final:
         return recs
-    recs = parallax_check(recs, c2w, Ks, kept, cfg.min_parallax_deg)
     recs = scale_check(recs, c2w, Ks, kept, edges, cfg.scale_min_tracks, cfg.track_max_px)
     n_ok = sum(r["registered"] for r in recs)
-    recs = twoview_check(recs, Ks, sparse, cfg.twoview_max_ratio, cfg.twoview_min_px, cfg.twoview_run_share,
-                         twoview_cache)
+    cache = {} if twoview_cache is None else twoview_cache
+    recs = twoview_check(recs, Ks, sparse, cfg.twoview_max_ratio, cfg.twoview_min_px, cfg.twoview_run_share, cache)
+    recs = parallax_check(recs, c2w, Ks, kept, cfg.verify_turn_deg, cfg.twoview_max_ratio, cfg.twoview_min_px,
+                          cfg.twoview_run_share, cache)
     if sum(r["registered"] for r in recs) == n_ok:
         return recs
     return connected_check(recs, cfg.link_min_matches, link_max_px=link_max_px(cfg), contest_px=link_contest_px(cfg))
@@ -1965,6 +1929,15 @@ def twoview_residual_px(q: torch.Tensor, p: torch.Tensor, K1: torch.Tensor, K2: 
     rel = torch.as_tensor(r[0], dtype=torch.float32)
     with torch.no_grad():
         return float(sampson_px(q.float(), p.float(), torch.eye(4), rel, K1.float(), K2.float()).median())
+
+
+def twoview_floor(key: tuple, pairs: dict, Ks, cache: dict) -> float | None:
+    """:func:`twoview_residual_px` of the matches of edge ``key`` = (i, j), i < j, kept in ``cache``; None for a set
+    of fewer than 8 matches or without a two-view solution."""
+    if key not in cache:
+        q, p, _ = pairs[key]
+        cache[key] = twoview_residual_px(q, p, Ks[key[0]], Ks[key[1]]) if len(q) >= 8 else None
+    return cache[key]
 
 
 def twoview_check(recs: list, Ks, pairs: dict, ratio: float, min_px: float, run_share: float = 0.25,
@@ -1993,10 +1966,7 @@ def twoview_check(recs: list, Ks, pairs: dict, ratio: float, min_px: float, run_
         floors = []
         for e, px in zip(r["edges"], r["edge_sampson_px"]):
             key = (min(r["frame"], e), max(r["frame"], e))
-            if key not in cache:
-                q, p, _ = pairs[key]
-                cache[key] = twoview_residual_px(q, p, Ks[key[0]], Ks[key[1]]) if len(q) >= 8 else None
-            f = cache[key]
+            f = twoview_floor(key, pairs, Ks, cache)
             floors.append(None if f is None else round(f, 3))
             if f is None or e not in ok:
                 continue
@@ -2027,6 +1997,88 @@ def twoview_check(recs: list, Ks, pairs: dict, ratio: float, min_px: float, run_
             r.update(registered=False, reason=(
                 f"pose inconsistent with {len(mine)} of its {n} match sets: more than {ratio:g}x their own "
                 f"two-view geometry's error (worst {worst(mine)})"))
+    return recs
+
+
+def turned_step(c2w_a: torch.Tensor, c2w_b: torch.Tensor, deg: float, axis: int) -> torch.Tensor:
+    """c2w_b with its centre moved so that the direction of travel from a to b, seen in camera a, turns by ``deg``
+    about one of four axes perpendicular to it (``axis`` 0-3: 0, 45, 90, 135 deg around it); the distance and
+    both orientations stay.  c2w [4,4] -> [4,4]."""
+    rel = torch.linalg.inv(c2w_a) @ c2w_b
+    t = rel[:3, 3]
+    n = t / t.norm().clamp_min(1e-12)
+    other = torch.zeros_like(n)
+    other[int(n.abs().argmin())] = 1.0  # the axis least parallel to n
+    u1 = torch.linalg.cross(n, other)
+    u1 = u1 / u1.norm()
+    u2 = torch.linalg.cross(n, u1)
+    phi = math.pi * axis / 4
+    u = math.cos(phi) * u1 + math.sin(phi) * u2
+    rel = rel.clone()
+    rel[:3, 3] = so3_exp(u * math.radians(deg)) @ t
+    return c2w_a @ rel
+
+
+def _median_or_none(v: list) -> str:
+    v = [x for x in v if x is not None]
+    return f"{float(np.median(v)):.2f}" if v else "none with a two-view solution"
+
+
+def parallax_check(recs: list, c2w, Ks, pairs: dict, turn_deg: float, ratio: float, min_px: float,
+                   run_share: float = 0.25, cache: dict | None = None) -> list:
+    """Can the reconstruction be verified at all?  The checks see a wrong translation only through parallax, and
+    only where it moves the matches by more than their noise.  So test them: turn the direction of travel of every
+    edge between registered frames by ``turn_deg`` (each about the one of four perpendicular axes that moves its
+    matches least) and judge the turned poses as :func:`twoview_check` would (an edge disagrees above ``ratio``
+    times, and ``min_px`` over, its matches' error under their own essential matrix).  Where fewer than
+    ``run_share`` of the edges would disagree, a wrong translation of that size would pass, and no frame counts as
+    registered.  Where (almost) nothing has parallax (fewer than MV_MIN_OBS tracks at 1 deg or more: identical
+    frames, a pan on a tripod), the positions are left to :func:`chain_warnings`' no-parallax warning instead.
+
+    It replaces a rule on the tracks' median triangulation angle (2 deg), which refused the first 40 frames of a
+    slow forward walk (synth_walk_start: 1.5 deg, poses 0.21 deg off, SIFT at 0.05 px) as readily as a blurred
+    video.  Measured on the runs kept from the suite (E6, 590fb31) and its real held-out cases: a turn of 2 deg is
+    seen by >= 25 % of the edges on all but synth_video and synth_walk_start (10 % and 15 %), of 10 deg by 64 %
+    (synth_walk_start), 72 % (synth_video) and 76-100 % on every other case.  ``turn_deg`` 0: off;
+    ``cache`` as :func:`twoview_check`'s.  recs: :func:`frame_quality` records (updated and returned)."""
+    ok = sorted(r["frame"] for r in recs if r["registered"])
+    if turn_deg <= 0 or ratio <= 0 or len(ok) < 3:
+        return recs
+    cache = {} if cache is None else cache
+    edges = sorted(k for k in pairs if k[0] in ok and k[1] in ok)
+    T = build_tracks(pairs, edges)
+    if T.n == 0:
+        return recs
+    c2w = torch.nan_to_num(c2w.detach().double())
+    Ks = torch.as_tensor(np.asarray(Ks)).double()
+    _, valid, angle = triangulate_tracks(T, c2w, Ks, ok, min_angle_deg=0.0, return_angle=True)
+    if int((angle[valid] >= 1.0).sum()) < MV_MIN_OBS:
+        return recs
+    seen, floors = 0, []
+    for a, b in edges:
+        if len(pairs[(a, b)][0]) < 8:
+            continue
+        f = twoview_floor((a, b), pairs, Ks.float(), cache)
+        floors.append(f)
+        if f is None:  # no two-view solution (no baseline to speak of): any direction of travel passes it
+            continue
+        q, p, _ = pairs[(a, b)]
+        q, p = q.double(), p.double()
+        with torch.no_grad():
+            px = min(float(sampson_px(q, p, c2w[a], turned_step(c2w[a], c2w[b], turn_deg, ax), Ks[a], Ks[b]).median())
+                     for ax in range(4))
+        seen += px > ratio * f and px - f > min_px
+    if not floors or seen >= run_share * len(floors):
+        return recs
+    why = (f"the reconstruction cannot be verified: with every step's direction of travel turned by {turn_deg:g} "
+           f"deg its poses would still explain {len(floors) - seen} of its {len(floors)} match sets within "
+           f"{ratio:g}x their own two-view geometry (only {100 * seen / len(floors):.0f} % would disagree, < "
+           f"{100 * run_share:.0f} %): its parallax is too small against its matches' noise (median "
+           f"{_median_or_none(floors)} px) for any check to see a wrong translation (the camera moves too "
+           f"little: with keyframes at a wider keyframe_min_deg, or --stride, its steps widen)")
+    for r in recs:
+        if r["registered"]:
+            r.update(registered=False, reason=why)
     return recs
 
 

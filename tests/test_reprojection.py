@@ -418,9 +418,10 @@ def test_track_noise_is_the_median_reprojection_error_and_scales_with_the_pixel_
     assert 0.5 * 0.2 < est[0.2] < 1.18 * 0.2 and abs(est[0.4] / est[0.2] - 2) < 0.25, est  # 0.196, 0.416
 
 
-def _chain(scales, n_pts=600, seed=0, step=0.3, cut=None):
+def _chain(scales, n_pts=600, seed=0, step=0.3, cut=None, noise=0.0):
     """8 cameras ``step`` (0.3) apart along x looking down +z at points 3-5 deep, each point seen by a run of 3-4
-    consecutive frames (as tracks are), matches only between consecutive frames (exact projections).  Camera k's
+    consecutive frames (as tracks are), matches only between consecutive frames (exact projections, or with
+    ``noise`` px of Gaussian noise per point and frame, the same in both of a frame's pairs).  Camera k's
     centre is rebuilt as C_{k-1} + scales[k-1] (C_k - C_{k-1}): each pair's relative pose keeps its direction,
     so the epipolar geometry of every match stays exact, but with scales != 1 the 3-view points no longer fit
     (the 'consistent but wrong' reconstruction).  With ``cut`` = j no point is seen both before and after frame j.
@@ -443,12 +444,13 @@ def _chain(scales, n_pts=600, seed=0, step=0.3, cut=None):
     for k in range(1, n):
         est[k, :3, 3] = est[k - 1, :3, 3] + scales[k - 1] * (c2w[k, :3, 3] - c2w[k - 1, :3, 3])
     pairs = {}
+    err = torch.as_tensor(rng.normal(0, 1, (n, n_pts, 2))) * noise  # [n, P, 2] each frame's error of each point
     for k in range(n - 1):
         sel = (first <= k) & (last >= k + 1)
         m = int(sel.sum())
         q, _ = project(X[sel], c2w[k].expand(m, 4, 4), K.expand(m, 3, 3))
         p, _ = project(X[sel], c2w[k + 1].expand(m, 4, 4), K.expand(m, 3, 3))
-        pairs[(k, k + 1)] = (q.float(), p.float(), torch.ones(m))
+        pairs[(k, k + 1)] = ((q + err[k][sel]).float(), (p + err[k + 1][sel]).float(), torch.ones(m))
     return c2w, est, K.expand(n, 3, 3).clone(), pairs
 
 
@@ -515,20 +517,27 @@ def test_multiview_check_of_a_thinly_tracked_reconstruction(case):
         assert reg == [] and all("reconstruction is multi-view inconsistent" in r["reason"] for r in recs), recs
 
 
-@pytest.mark.parametrize("step, verified", [(0.3, True), (0.05, False), (0.0, True)])
-def test_parallax_check_fails_what_no_check_can_verify(step, verified):
-    """Exact chains: cameras 0.3 apart (tracks at ~9 deg) pass; 0.05 apart (~1.4 deg) the reconstruction cannot be
-    verified, since with so little parallax a wrong scale or translation passes every check, and no frame counts
-    as registered; identical centres (no parallax at all) are left to the no-parallax warning."""
+@pytest.mark.parametrize("step, noise, verified", [(0.3, 0.0, True), (0.3, 1.0, False), (1.0, 0.3, True),
+                                                   (0.1, 0.3, False), (0.05, 0.0, False), (0.0, 0.0, True)])
+def test_parallax_check_fails_what_no_check_can_verify(step, noise, verified):
+    """Exact chains whose matches carry ``noise`` px: with every step's direction of travel turned by 10 deg, the
+    poses must fail the two-view check (a quarter of the edges > 3x and 0.1 px over their own two-view error),
+    else a wrong translation would pass and the reconstruction cannot be verified.  Cameras 0.3 apart (tracks at
+    ~9 deg) pass with exact matches and fail with 1 px of noise; 1.0 apart pass through 0.3 px; 0.1 apart (~3 deg)
+    fail at 0.3 px; 0.05 apart fail even exact (the turn moves no match 0.1 px); identical centres (no parallax at
+    all) are left to the no-parallax warning."""
     from ctnerf_lite.ctnerf import parallax_check
 
-    _, est, Ks, pairs = _chain([1] * 7, n_pts=300, seed=4, step=step)
+    _, est, Ks, pairs = _chain([1] * 7, n_pts=300, seed=4, step=step, noise=noise)
     recs = [{"frame": k, "registered": True, "reason": ""} for k in range(8)]
-    out = parallax_check(recs, est, Ks, pairs, 2.0)
+    out = parallax_check([dict(r) for r in recs], est, Ks, pairs, 10.0, 3.0, 0.1, 0.25)
     assert [r["registered"] for r in out] == [verified] * 8, out[0]["reason"]
     if not verified:
-        assert out[0]["reason"].startswith("the reconstruction cannot be verified: its ") and "< 2)" in out[0]["reason"]
-    assert all(r["registered"] for r in parallax_check([dict(r, registered=True) for r in recs], est, Ks, pairs, 0))
+        assert out[0]["reason"].startswith("the reconstruction cannot be verified: with every step's direction of "
+                                           "travel turned by 10 deg"), out[0]["reason"]
+    if (step, noise) == (0.1, 0.3):  # the same matches see a turn of 45 deg
+        assert all(r["registered"] for r in parallax_check([dict(r) for r in recs], est, Ks, pairs, 45.0, 3.0, 0.1))
+    assert all(r["registered"] for r in parallax_check([dict(r) for r in recs], est, Ks, pairs, 0.0, 3.0, 0.1))
 
 
 @pytest.mark.parametrize("cut", [None, 4, 2])

@@ -275,6 +275,10 @@ class Config:
     the tracks of the optimisation's edges, triangulated within track_max_px) splits the reconstruction into parts
     whose relative scale nothing fixes; only the longest part counts as registered
     (:func:`ctnerf_lite.ctnerf.scale_check`; 0 = off)."""
+    scale_max_ratio: float = 1.1
+    """... and where tracks do span it, a frame whose tracks, triangulated from the frames up to it and from it on,
+    put the two sides' scales more than this factor apart (median over the tracks) splits it there too
+    (:func:`ctnerf_lite.ctnerf.side_scale`; 0 = off)."""
     twoview_max_ratio: float = 3.0
     """In the final verdict, an edge whose matches' median epipolar error under the poses is above this many times
     their error under their own essential matrix disagrees; where twoview_run_share of the edges disagree the
@@ -380,7 +384,7 @@ RANGES = {
     "ba_weight": (0, INF), "ba_huber_px": (1e-6, INF), "ba_obs": (1, 1 << 20),
     "lr_points": (0, 1), "ds_weight": (0, INF), "ds_rays": (1, 1 << 20), "ds_angle_deg": (1e-6, 180),
     "track_max_px": (1e-3, INF), "polish_iters": (0, 1 << 20), "polish_field_iters": (0, 1 << 30),
-    "scale_min_tracks": (0, 1 << 30),
+    "scale_min_tracks": (0, 1 << 30), "scale_max_ratio": (0, INF),
     "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_still_deg": (0, INF),
     "polish_still_steps": (1, 1 << 20), "polish_max_sampson_px": (0, INF),
     "polish_huber_sigma": (1e-3, INF), "polish_inlier_sigma": (1e-3, INF),

@@ -1015,29 +1015,88 @@ def tracks_across(tracks: Tracks, use: torch.Tensor, frames: list) -> dict:
     return {j: int(((lo < j) & (hi > j)).sum()) for j in f[1:-1]}
 
 
-def scale_check(recs: list, c2w, Ks, pairs: dict, edges: list, min_tracks: int, max_px: float = 3.0) -> list:
+def side_scale(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, ok: list, j: int, max_px: float = 3.0,
+               min_angle_deg: float = 1.0, window: int = 0):
+    """The scale of the frames after registered frame j relative to those before it, as the tracks see it: each
+    track seen both before and after j is triangulated twice, from the registered frames ``ok`` up to j and from j
+    on (:func:`triangulate_tracks`, ``max_px``, ``min_angle_deg``), and its two distances from camera j compared.
+    Frames after j at s times their true spacing from camera j put every such point s times as far: the median
+    log ratio is log s.  ``window`` > 0: each side only its ``window`` registered frames nearest j (and j), so that
+    a part of the reconstruction that is wrong in another way, far from j, does not enter j's verdict.  -> (median
+    log ratio, its standard error from the MAD, tracks used), or None with fewer than MV_MIN_OBS tracks triangulated
+    on both sides.  ok sorted; c2w [N,4,4], Ks [N,3,3] float64."""
+    i = ok.index(j)
+    before = ok[max(0, i - window):i + 1] if window > 0 else ok[:i + 1]
+    after = ok[i:i + window + 1] if window > 0 else ok[i:]
+    f = tracks.frame
+    side_a = torch.isin(f, torch.as_tensor(before[:-1], dtype=torch.long))
+    side_b = torch.isin(f, torch.as_tensor(after[1:], dtype=torch.long))
+    n_before = torch.zeros(tracks.n, dtype=torch.long).index_add_(0, tracks.track, side_a.long())
+    n_after = torch.zeros(tracks.n, dtype=torch.long).index_add_(0, tracks.track, side_b.long())
+    mine = (n_before > 0) & (n_after > 0)  # [n] the tracks that span j
+    if int(mine.sum()) < MV_MIN_OBS:
+        return None
+    m = mine[tracks.track]
+    sub = Tracks(f[m], tracks.uv[m], (torch.cumsum(mine.long(), 0) - 1)[tracks.track[m]], int(mine.sum()))
+    Xa, va = triangulate_tracks(sub, c2w, Ks, before, max_px, min_angle_deg)
+    Xb, vb = triangulate_tracks(sub, c2w, Ks, after, max_px, min_angle_deg)
+    v = va & vb
+    if int(v.sum()) < MV_MIN_OBS:
+        return None
+    Cj = c2w[j, :3, 3]
+    r = torch.log((Xb[v].double() - Cj).norm(dim=-1) / (Xa[v].double() - Cj).norm(dim=-1).clamp_min(1e-12))
+    med = float(r.median())
+    se = 1.4826 * 1.2533 * float((r - med).abs().median()) / math.sqrt(len(r))  # the median's, from the MAD
+    return med, se, int(v.sum())
+
+
+SCALE_WINDOW = 5  # registered frames on each side of a frame whose tracks judge its two sides' scales
+
+
+def scale_check(recs: list, c2w, Ks, pairs: dict, edges: list, min_tracks: int, max_px: float = 3.0,
+                max_ratio: float = 0.0) -> list:
     """Is the reconstruction one scale?  Where fewer than ``min_tracks`` tracks are seen both before and after a
     registered frame j, every point lies on one side of it: the frames before and after j share camera j alone, and
     a shared camera fixes rotation and position but not scale, so the two sides can differ in scale by any factor
-    without any match, epipolar or multi-view residual seeing it.  The tracks are those of the optimisation's
-    ``edges``, triangulated from the registered frames (observations within ``max_px``).  The longest stretch between
-    such frames stays registered (the earlier one on a tie), the other frames do not.  Measured on the held-out
-    synth_light at seed 808 (exposure falling along a free path): 30 of 30 passed every other check at 10.5 deg,
-    each side right to 0.02 deg a step but the steps after frame 17 at 0.37 of their true length; no track spans
-    frame 17, while on every other run kept from the suite and its held-out seeds at least 10 span every frame.
-    recs: :func:`frame_quality` records (updated and returned)."""
+    without any match, epipolar or multi-view residual seeing it.  Where tracks do span j, ``max_ratio`` (> 1)
+    compares the two sides' scales (:func:`side_scale`): more than that factor apart, and by more than 4 standard
+    errors, j splits the reconstruction too.  The tracks are those of the optimisation's ``edges``, triangulated
+    from the registered frames (observations within ``max_px``).  The longest stretch between such frames stays
+    registered (the earlier one on a tie), the other frames do not.
+
+    Measured on the held-out synth_light at seed 808 (exposure falling along a free path): 30 of 30 passed every
+    other check at 10.5 deg, each side right to 0.02 deg a step but the steps after frame 17 at 0.37 of their true
+    length; no track spans frame 17, while on every other run kept from the suite and its held-out seeds at least
+    10 span every frame.  A break where tracks do span passed every check: the steps after the middle frame of
+    synth_orbit, synth_video, synth_walk_start set to half their length left >= 345 tracks spanning it within 3 px
+    and moved the multi-view median by <= 0.8 px.  :func:`side_scale` reads such breaks back to 0.001 (0.8 -> 0.798-
+    0.801, 124-6366 standard errors) on every run kept from the suite (E6), while the worst cut of any of them sits
+    within 1.3 % of one scale.  recs: :func:`frame_quality` records (updated and returned)."""
     ok = sorted(r["frame"] for r in recs if r["registered"])
-    if min_tracks <= 0 or len(ok) < 3:
+    if (min_tracks <= 0 and max_ratio <= 1) or len(ok) < 3:
         return recs
     T = build_tracks(pairs, [e for e in edges if e[0] in ok and e[1] in ok])
     if T.n == 0:
         return recs
-    _, valid, inl = triangulate_tracks(T, torch.nan_to_num(c2w.detach().double()), torch.as_tensor(np.asarray(Ks)),
-                                       ok, max_px, min_angle_deg=0.0, return_inliers=True)
-    cuts = [j for j, n in tracks_across(T, valid[T.track] & inl, ok).items() if n < min_tracks]
-    if not cuts:
+    c2w, Ks = torch.nan_to_num(c2w.detach().double()), torch.as_tensor(np.asarray(Ks)).double()
+    why = {}
+    if min_tracks > 0:
+        _, valid, inl = triangulate_tracks(T, c2w, Ks, ok, max_px, min_angle_deg=0.0, return_inliers=True)
+        for j, n in tracks_across(T, valid[T.track] & inl, ok).items():
+            if n < min_tracks:
+                why[j] = (f"fewer than {min_tracks} tracks are seen both before and after frame {j}, so the frames on "
+                          f"either side of it can differ in scale by any factor (--set scale_min_tracks=0 keeps them)")
+    if max_ratio > 1:
+        for j in ok[1:-1]:
+            s = None if j in why else side_scale(T, c2w, Ks, ok, j, max_px, window=SCALE_WINDOW)
+            if s is not None and abs(s[0]) > math.log(max_ratio) and abs(s[0]) > 4 * s[1]:
+                why[j] = (f"the {s[2]} tracks seen both before and after frame {j} put the frames after it at "
+                          f"{math.exp(s[0]):.3f}x the scale of those before it (median; more than {max_ratio:g}x "
+                          f"apart: a broken scale, or frames beside it that fit no scale) (--set scale_max_ratio=0 "
+                          f"keeps them)")
+    if not why:
         return recs
-    bounds = [ok[0]] + cuts + [ok[-1]]
+    bounds = [ok[0]] + sorted(why) + [ok[-1]]
     parts = [[k for k in ok if a <= k <= b] for a, b in zip(bounds[:-1], bounds[1:])]
     main = parts[max(range(len(parts)), key=lambda i: (len(parts[i]), -i))]
     for r in recs:
@@ -1045,9 +1104,7 @@ def scale_check(recs: list, c2w, Ks, pairs: dict, edges: list, min_tracks: int, 
         if r["registered"] and k not in main:
             j = main[-1] if k > main[-1] else main[0]  # the main stretch's end on k's side
             r.update(registered=False, reason=f"not tied in scale to the main reconstruction (frames {_span(main)}): "
-                                              f"fewer than {min_tracks} tracks are seen both before and after frame "
-                                              f"{j}, so the frames on either side of it can differ in scale by any "
-                                              f"factor (--set scale_min_tracks=0 keeps them)")
+                                              f"{why[j]}")
     return recs
 
 
@@ -1908,7 +1965,7 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     recs = multiview_check(recs, c2w, Ks, kept, cfg)
     if not final:
         return recs
-    recs = scale_check(recs, c2w, Ks, kept, edges, cfg.scale_min_tracks, cfg.track_max_px)
+    recs = scale_check(recs, c2w, Ks, kept, edges, cfg.scale_min_tracks, cfg.track_max_px, cfg.scale_max_ratio)
     n_ok = sum(r["registered"] for r in recs)
     cache = {} if twoview_cache is None else twoview_cache
     recs = twoview_check(recs, Ks, sparse, cfg.twoview_max_ratio, cfg.twoview_min_px, cfg.twoview_run_share, cache)
@@ -2039,7 +2096,8 @@ def parallax_check(recs: list, c2w, Ks, pairs: dict, turn_deg: float, ratio: flo
     slow forward walk (synth_walk_start: 1.5 deg, poses 0.21 deg off, SIFT at 0.05 px) as readily as a blurred
     video.  Measured on the runs kept from the suite (E6, 590fb31) and its real held-out cases: a turn of 2 deg is
     seen by >= 25 % of the edges on all but synth_video and synth_walk_start (10 % and 15 %), of 10 deg by 64 %
-    (synth_walk_start), 72 % (synth_video) and 76-100 % on every other case.  ``turn_deg`` 0: off;
+    (synth_walk_start), 72 % (synth_video) and 83-100 % of them on every other case (the real ones >= 94 %).
+    ``turn_deg`` 0: off;
     ``cache`` as :func:`twoview_check`'s.  recs: :func:`frame_quality` records (updated and returned)."""
     ok = sorted(r["frame"] for r in recs if r["registered"])
     if turn_deg <= 0 or ratio <= 0 or len(ok) < 3:

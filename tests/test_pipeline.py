@@ -1,6 +1,7 @@
 """Part 4: the incremental schedule, checkpoints and resume, bad input, the CLI contract."""
 import json
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -1014,7 +1015,7 @@ def test_the_final_verdict_alone_splits_parts_tied_by_a_far_weak_link():
     est = c2w.copy()
     est[5, :3, :3] = cv2_rodrigues([np.radians(3.0), 0, 0])
     P, Ks = torch.as_tensor(est, dtype=torch.float32), torch.as_tensor(np.repeat(K[None], n, 0), dtype=torch.float32)
-    cfg = get_config("lite", mv_check=False)
+    cfg = get_config("lite", mv_check=False, verify_turn_deg=0)  # 2 px of parallax an edge: tested on its own
     assert cfg.link_min_matches == 50
     during = judge_registration(P, Ks, pairs, list(pairs), list(range(n)), cfg, final=False)
     assert [r["frame"] for r in during if r["registered"]] == [0, 1, 2, 3, 4, 6, 7, 8, 9]
@@ -1042,8 +1043,13 @@ def test_a_link_whose_own_matches_disagree_does_not_join_parts(link_check, final
     T[:3, 3] = c2w[6, :3, 3] - T[:3, :3] @ c2w[6, :3, 3]  # about frame 6's centre
     est[6:] = T @ c2w[6:]
     P, Ks = torch.as_tensor(est, dtype=torch.float32), torch.as_tensor(np.repeat(K[None], n, 0), dtype=torch.float32)
-    cfg = get_config("lite", mv_check=False, link_check=link_check)
+    # the other checks of the final verdict off (as above), the one-scale check by the sides' scales too: with the
+    # link check off it is what sees the turned part (below)
+    cfg = get_config("lite", mv_check=False, link_check=link_check, verify_turn_deg=0, scale_max_ratio=0)
     assert cfg.quality_max_sampson_px == 0.5
+    if final and not link_check:
+        both = judge_registration(P, Ks, pairs, edges, list(range(n)), replace(cfg, scale_max_ratio=1.1))
+        assert not all(r["registered"] for r in both if r["frame"] >= 6), [r["reason"] for r in both]
     recs = {r["frame"]: r for r in judge_registration(P, Ks, pairs, edges, list(range(n)), cfg, final=final)}
     assert recs[5]["edge_sampson_px"][recs[5]["edges"].index(6)] > 1.0  # the link itself is off ...
     assert max(recs[5]["edge_sampson_px"][:2]) < 1e-3 and recs[5]["sampson_px_median"] < 1e-3  # ... its frames not
@@ -1204,7 +1210,9 @@ def test_video_steps_register_on_keyframes_and_resume_exactly():
     from ctnerf_lite.ctnerf import relative_rotation_errors_deg
 
     imgs, _, K, c2w = make_scene("orbit", 19, (96, 72), seed=23, arc_deg=9.0)
-    cfg = get_config("smoke", **TINY, test_every=0)
+    # 9 deg of orbit at 96x72: too little parallax for the final verdict to verify (parallax_check, tested on its
+    # own); the keyframes and the frames between are what this test is about
+    cfg = get_config("smoke", **TINY, test_every=0, verify_turn_deg=0)
     states = []
     full = run(imgs, K, cfg, _matcher(imgs, cfg), checkpoint_fn=lambda s: states.append(s), progress=False)
     keys = full.keyframes

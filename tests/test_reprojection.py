@@ -523,9 +523,9 @@ def test_parallax_check_fails_what_no_check_can_verify(step, noise, verified):
     """Exact chains whose matches carry ``noise`` px: with every step's direction of travel turned by 10 deg, the
     poses must fail the two-view check (a quarter of the edges > 3x and 0.1 px over their own two-view error),
     else a wrong translation would pass and the reconstruction cannot be verified.  Cameras 0.3 apart (tracks at
-    ~9 deg) pass with exact matches and fail with 1 px of noise; 1.0 apart pass through 0.3 px; 0.1 apart (~3 deg)
-    fail at 0.3 px; 0.05 apart fail even exact (the turn moves no match 0.1 px); identical centres (no parallax at
-    all) are left to the no-parallax warning."""
+    ~9 deg) pass with exact matches and fail with 1 px of noise; 1.0 apart (~23 deg) pass through 0.3 px; 0.1
+    apart (~3 deg) fail at 0.3 px; 0.05 apart fail even exact (the turn moves no match 0.1 px); identical centres
+    (no parallax at all) are left to the no-parallax warning."""
     from ctnerf_lite.ctnerf import parallax_check
 
     _, est, Ks, pairs = _chain([1] * 7, n_pts=300, seed=4, step=step, noise=noise)
@@ -538,6 +538,30 @@ def test_parallax_check_fails_what_no_check_can_verify(step, noise, verified):
     if (step, noise) == (0.1, 0.3):  # the same matches see a turn of 45 deg
         assert all(r["registered"] for r in parallax_check([dict(r) for r in recs], est, Ks, pairs, 45.0, 3.0, 0.1))
     assert all(r["registered"] for r in parallax_check([dict(r) for r in recs], est, Ks, pairs, 0.0, 3.0, 0.1))
+
+
+@pytest.mark.parametrize("scale, noise, kept", [(1.0, 0.3, 8), (0.95, 0.3, 8), (0.6, 0.0, 5), (0.6, 0.3, 5),
+                                                 (1.5, 0.3, 5)])
+def test_scale_check_splits_where_the_sides_of_a_frame_disagree_in_scale(scale, noise, kept):
+    """Steps after frame 4 at ``scale`` times their length: every pair's epipolar geometry stays exact and 139
+    tracks still span frame 4, so the check by spanning tracks passes it; triangulated from frames 0-4 and from
+    4-7, those tracks put the far side at ``scale`` times the near one's scale (read back within 1 % through 0.3 px
+    of noise), and beyond 1.1x either way the shorter side is split off.  A 5 % difference stays (a threshold, not
+    a blind spot: side_scale reads it as 0.94-0.95)."""
+    import math
+
+    from ctnerf_lite.ctnerf import build_tracks, scale_check, side_scale
+
+    _, est, Ks, pairs = _chain([1, 1, 1, 1, scale, scale, scale], n_pts=600, seed=3, noise=noise)
+    recs = [{"frame": k, "registered": True, "reason": ""} for k in range(8)]
+    med, se, n = side_scale(build_tracks(pairs, list(pairs)), est, Ks.double(), list(range(8)), 4)
+    assert n > 100 and math.exp(med) == pytest.approx(scale, rel=0.01 + 0.01 * (noise > 0)), (med, se, n)
+    out = scale_check([dict(r) for r in recs], est, Ks, pairs, list(pairs), 3, 3.0, 1.1)
+    assert [r["frame"] for r in out if r["registered"]] == list(range(kept)), [r["reason"] for r in out]
+    if kept < 8:
+        why = out[7]["reason"]
+        assert "seen both before and after frame 4 put the frames after it at" in why and "a broken scale" in why, why
+    assert all(r["registered"] for r in scale_check([dict(r) for r in recs], est, Ks, pairs, list(pairs), 3, 3.0, 0))
 
 
 @pytest.mark.parametrize("cut", [None, 4, 2])

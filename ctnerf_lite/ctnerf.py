@@ -1069,9 +1069,10 @@ def scale_check(recs: list, c2w, Ks, pairs: dict, edges: list, min_tracks: int, 
     length; no track spans frame 17, while on every other run kept from the suite and its held-out seeds at least
     10 span every frame.  A break where tracks do span passed every check: the steps after the middle frame of
     synth_orbit, synth_video, synth_walk_start set to half their length left >= 345 tracks spanning it within 3 px
-    and moved the multi-view median by <= 0.8 px.  :func:`side_scale` reads such breaks back to 0.001 (0.8 -> 0.798-
-    0.801, 124-6366 standard errors) on every run kept from the suite (E6), while the worst cut of any of them sits
-    within 1.3 % of one scale.  recs: :func:`frame_quality` records (updated and returned)."""
+    and moved the multi-view median by <= 0.8 px.  :func:`side_scale` (SCALE_WINDOW frames a side) reads a break of
+    0.8 back as 0.798-0.804 (31-5449 standard errors) on every run kept from the suite (E6), its real held-out cases
+    and its seeds + 1000, while the worst cut of any of those runs sits within 3.1 % of one scale (0.988-1.031).
+    recs: :func:`frame_quality` records (updated and returned)."""
     ok = sorted(r["frame"] for r in recs if r["registered"])
     if (min_tracks <= 0 and max_ratio <= 1) or len(ok) < 3:
         return recs

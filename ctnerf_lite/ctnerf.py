@@ -1015,6 +1015,9 @@ def tracks_across(tracks: Tracks, use: torch.Tensor, frames: list) -> dict:
     return {j: int(((lo < j) & (hi > j)).sum()) for j in f[1:-1]}
 
 
+SCALE_MIN_SPANNING = 30  # tracks triangulated on both sides of a frame that a verdict on their scales needs
+
+
 def side_scale(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, ok: list, j: int, max_px: float = 3.0,
                min_angle_deg: float = 1.0, window: int = 0):
     """The scale of the frames after registered frame j relative to those before it, as the tracks see it: each
@@ -1023,8 +1026,9 @@ def side_scale(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, ok: list, j:
     Frames after j at s times their true spacing from camera j put every such point s times as far: the median
     log ratio is log s.  ``window`` > 0: each side only its ``window`` registered frames nearest j (and j), so that
     a part of the reconstruction that is wrong in another way, far from j, does not enter j's verdict.  -> (median
-    log ratio, its standard error from the MAD, tracks used), or None with fewer than MV_MIN_OBS tracks triangulated
-    on both sides.  ok sorted; c2w [N,4,4], Ks [N,3,3] float64."""
+    log ratio, its standard error from the MAD, tracks used), or None with fewer than SCALE_MIN_SPANNING tracks
+    triangulated on both sides (measured: 12 tracks read a correct cut of synth_walk_start at seed 1032 as 0.88,
+    the truth 1.01).  ok sorted; c2w [N,4,4], Ks [N,3,3] float64."""
     i = ok.index(j)
     before = ok[max(0, i - window):i + 1] if window > 0 else ok[:i + 1]
     after = ok[i:i + window + 1] if window > 0 else ok[i:]
@@ -1034,14 +1038,14 @@ def side_scale(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, ok: list, j:
     n_before = torch.zeros(tracks.n, dtype=torch.long).index_add_(0, tracks.track, side_a.long())
     n_after = torch.zeros(tracks.n, dtype=torch.long).index_add_(0, tracks.track, side_b.long())
     mine = (n_before > 0) & (n_after > 0)  # [n] the tracks that span j
-    if int(mine.sum()) < MV_MIN_OBS:
+    if int(mine.sum()) < SCALE_MIN_SPANNING:
         return None
     m = mine[tracks.track]
     sub = Tracks(f[m], tracks.uv[m], (torch.cumsum(mine.long(), 0) - 1)[tracks.track[m]], int(mine.sum()))
     Xa, va = triangulate_tracks(sub, c2w, Ks, before, max_px, min_angle_deg)
     Xb, vb = triangulate_tracks(sub, c2w, Ks, after, max_px, min_angle_deg)
     v = va & vb
-    if int(v.sum()) < MV_MIN_OBS:
+    if int(v.sum()) < SCALE_MIN_SPANNING:
         return None
     Cj = c2w[j, :3, 3]
     r = torch.log((Xb[v].double() - Cj).norm(dim=-1) / (Xa[v].double() - Cj).norm(dim=-1).clamp_min(1e-12))
@@ -1050,7 +1054,7 @@ def side_scale(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, ok: list, j:
     return med, se, int(v.sum())
 
 
-SCALE_WINDOW = 5  # registered frames on each side of a frame whose tracks judge its two sides' scales
+SCALE_WINDOW = 10  # registered frames on each side of a frame whose tracks judge its two sides' scales
 
 
 def scale_check(recs: list, c2w, Ks, pairs: dict, edges: list, min_tracks: int, max_px: float = 3.0,

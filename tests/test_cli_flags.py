@@ -21,7 +21,7 @@ FAST = ["--preset", "smoke", "--set=beta_init=20", "--set=beta_track=3", "--set=
         # a 64x48 toy scene has too few matches for the registration checks (pairwise, multi-view, one-scale and
         # two-view, each tested on its own); the flags are what is tested here
         "--set=quality_min_matches=0", "--set=quality_max_sampson_px=1e9", "--set=defer=false",
-        "--set=mv_check=false", "--set=scale_min_tracks=0", "--set=twoview_max_ratio=0",
+        "--set=mv_check=false", "--set=scale_min_tracks=0", "--set=scale_max_ratio=0", "--set=twoview_max_ratio=0",
         "--set=polish_field_iters=5"]  # the final BA's field refit (100 by default) would be most of the iterations
 
 

@@ -458,7 +458,7 @@ def test_cli_run_contract(tmp_path, capsys):
     args += [f"--set={k}={v}" for k, v in TINY.items()] + ["--set=quality_min_matches=0",
                                                            "--set=quality_max_sampson_px=1e9", "--set=defer=false",
                                                            "--set=mv_check=false", "--set=scale_min_tracks=0",
-                                                           "--set=twoview_max_ratio=0"]
+                                                           "--set=scale_max_ratio=0", "--set=twoview_max_ratio=0"]
     assert main(args) == 0
     for f in ("transforms.json", "checkpoint.pt", "log.jsonl", "config.json", "metrics.json"):
         assert (out / f).is_file(), f

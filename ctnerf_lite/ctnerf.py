@@ -1073,10 +1073,12 @@ def scale_check(recs: list, c2w, Ks, pairs: dict, edges: list, min_tracks: int, 
     length; no track spans frame 17, while on every other run kept from the suite and its held-out seeds at least
     10 span every frame.  A break where tracks do span passed every check: the steps after the middle frame of
     synth_orbit, synth_video, synth_walk_start set to half their length left >= 345 tracks spanning it within 3 px
-    and moved the multi-view median by <= 0.8 px.  :func:`side_scale` (SCALE_WINDOW frames a side) reads a break of
-    0.8 back as 0.798-0.804 (31-5449 standard errors) on every run kept from the suite (E6), its real held-out cases
-    and its seeds + 1000, while the worst cut of any of those runs sits within 3.1 % of one scale (0.988-1.031).
-    recs: :func:`frame_quality` records (updated and returned)."""
+    and moved the multi-view median by <= 0.8 px.  :func:`side_scale` (SCALE_WINDOW frames a side, at least
+    SCALE_MIN_SPANNING tracks) reads a break of 0.8 back as 0.798-0.802 (75-5053 standard errors) on every run kept
+    from the suite (E6), its real held-out cases and its seeds + 1000, while the worst cut of any of those runs sits
+    within 1.6 % of one scale (0.984-1.014).  With 5 frames a side a slow walk's local jitter (a 300-frame walk,
+    mid-run: 1.14 at a cut whose true ratio was 1.15) split it seven times: jitter of steps far shorter than the
+    scene's depth, not a broken scale.  recs: :func:`frame_quality` records (updated and returned)."""
     ok = sorted(r["frame"] for r in recs if r["registered"])
     if (min_tracks <= 0 and max_ratio <= 1) or len(ok) < 3:
         return recs

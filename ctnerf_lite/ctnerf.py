@@ -2119,10 +2119,11 @@ def parallax_check(recs: list, c2w, Ks, pairs: dict, turn_deg: float, ratio: flo
     _, valid, angle = triangulate_tracks(T, c2w, Ks, ok, min_angle_deg=0.0, return_angle=True)
     if int((angle[valid] >= 1.0).sum()) < MV_MIN_OBS:
         return recs
+    judged = [e for e in edges if len(pairs[e][0]) >= 8]
     seen, floors = 0, []
-    for a, b in edges:
-        if len(pairs[(a, b)][0]) < 8:
-            continue
+    for a, b in judged:
+        if seen >= run_share * len(judged):  # enough edges see the turn already: verified
+            return recs
         f = twoview_floor((a, b), pairs, Ks.float(), cache)
         floors.append(f)
         if f is None:  # no two-view solution (no baseline to speak of): any direction of travel passes it
@@ -2133,7 +2134,7 @@ def parallax_check(recs: list, c2w, Ks, pairs: dict, turn_deg: float, ratio: flo
             px = min(float(sampson_px(q, p, c2w[a], turned_step(c2w[a], c2w[b], turn_deg, ax), Ks[a], Ks[b]).median())
                      for ax in range(4))
         seen += px > ratio * f and px - f > min_px
-    if not floors or seen >= run_share * len(floors):
+    if not judged or seen >= run_share * len(judged):
         return recs
     why = (f"the reconstruction cannot be verified: with every step's direction of travel turned by {turn_deg:g} "
            f"deg its poses would still explain {len(floors) - seen} of its {len(floors)} match sets within "

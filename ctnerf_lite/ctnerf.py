@@ -709,6 +709,8 @@ def sampson_px(q: torch.Tensor, p: torch.Tensor, c2w1: torch.Tensor, c2w2: torch
     from kornia.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_epipolar_distance
 
     M = len(q)
+    if c2w1.dim() == c2w2.dim() == K.dim() == 2 and (K2 is None or K2.dim() == 2):
+        M, q, p = 1, q[None], p[None]  # one pair of cameras: one F for every match ([1,M,2] points)
     c2w1, c2w2 = c2w1.expand(M, 4, 4), c2w2.expand(M, 4, 4)
     # no baseline (e.g. a new pose started at P_{i-1}): no epipolar geometry, so those matches count 0 and
     # get no gradient; a stand-in pose keeps the arithmetic finite
@@ -719,6 +721,9 @@ def sampson_px(q: torch.Tensor, p: torch.Tensor, c2w1: torch.Tensor, c2w2: torch
     w1, w2 = torch.linalg.inv(c2w1), torch.linalg.inv(c2w2)  # world-to-camera
     E = essential_from_Rt(w1[:, :3, :3], w1[:, :3, 3:], w2[:, :3, :3], w2[:, :3, 3:])  # [M,3,3]
     K1b, K2b = K.expand(M, 3, 3), (K if K2 is None else K2).expand(M, 3, 3)
+    if q.dim() == 3:  # [1,M,2]
+        d2 = sampson_epipolar_distance(q, p, fundamental_from_essential(E, K1b, K2b), squared=True)[0]  # [M]
+        return torch.where(valid, torch.sqrt(d2 + 1e-8), torch.zeros_like(d2))
     d2 = sampson_epipolar_distance(q[:, None], p[:, None], fundamental_from_essential(E, K1b, K2b), squared=True)
     return torch.where(valid, torch.sqrt(d2[:, 0] + 1e-8), torch.zeros_like(d2[:, 0]))
 
@@ -828,13 +833,25 @@ def build_tracks(pairs: dict, edges: list, min_len: int = 2) -> Tracks:
 
 def _same_track_pairs(ts: torch.Tensor):
     """Every pair (a, b), a < b, of positions in ``ts`` (track ids sorted so a track's observations are adjacent)
-    that belong to one track, by offset b - a = 1, 2, ...  -> (a [P], b [P]) long."""
+    that belong to one track, by offset b - a = 1, 2, ...  At offset k only the positions with k more of their
+    track after them are looked at, so the cost is the number of pairs, not the longest track times every
+    observation (a slow walk's tracks run through a hundred frames).  -> (a [P], b [P]) long."""
     A_, B_ = [torch.zeros(0, dtype=torch.long)], [torch.zeros(0, dtype=torch.long)]
-    for k in range(1, int(torch.bincount(ts).max()) if len(ts) else 1):
-        a = torch.arange(len(ts) - k)
-        a = a[ts[a] == ts[a + k]]
+    if len(ts) == 0:
+        return A_[0], B_[0]
+    start = torch.ones(len(ts), dtype=torch.bool)
+    start[1:] = ts[1:] != ts[:-1]
+    first = torch.nonzero(start)[:, 0]  # [n] where each track begins
+    length = torch.diff(first, append=torch.tensor([len(ts)]))  # [n]
+    run = torch.repeat_interleave(torch.arange(len(first)), length)  # [O] the run (track) of each position
+    after = first[run] + length[run] - 1 - torch.arange(len(ts))  # [O] positions of its track after it
+    a = torch.nonzero(after >= 1)[:, 0]
+    k = 1
+    while len(a):
         A_.append(a)
         B_.append(a + k)
+        k += 1
+        a = a[after[a] >= k]
     return torch.cat(A_), torch.cat(B_)
 
 
@@ -874,10 +891,9 @@ def triangulate_tracks(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, fram
 
     # 1) each track's best-conditioned pair: the two posed observations whose rays are furthest apart
     order = torch.argsort(t, stable=True)  # observations grouped by track
-    ts, ds_, us = t[order], d[order], use[order]
+    order = order[use[order]]  # only the posed ones can make a pair
+    ts, ds_ = t[order], d[order]
     pa, pb = _same_track_pairs(ts)
-    both = us[pa] & us[pb]
-    pa, pb = pa[both], pb[both]
     wide = (ds_[pa] * ds_[pb]).sum(-1)  # cosine: smaller = wider
     srt = torch.argsort(ts[pa].double() * 4.0 + (wide + 1.0), stable=True)  # by track, widest first
     first = torch.ones(len(srt), dtype=torch.bool)
@@ -1094,8 +1110,15 @@ def scale_check(recs: list, c2w, Ks, pairs: dict, edges: list, min_tracks: int, 
                 why[j] = (f"fewer than {min_tracks} tracks are seen both before and after frame {j}, so the frames on "
                           f"either side of it can differ in scale by any factor (--set scale_min_tracks=0 keeps them)")
     if max_ratio > 1:
-        for j in ok[1:-1]:
-            s = None if j in why else side_scale(T, c2w, Ks, ok, j, max_px, window=SCALE_WINDOW)
+        order = torch.argsort(T.frame, stable=True)  # observations by frame: each cut reads only its window's
+        by_frame = T.frame[order]
+        for n, j in enumerate(ok[1:-1], 1):
+            if j in why:
+                continue
+            lo, hi = ok[max(0, n - SCALE_WINDOW)], ok[min(len(ok) - 1, n + SCALE_WINDOW)]
+            sel = torch.sort(order[torch.searchsorted(by_frame, lo):torch.searchsorted(by_frame, hi, right=True)])[0]
+            W = Tracks(T.frame[sel], T.uv[sel], T.track[sel], T.n)  # the same tracks, seen in the window only
+            s = side_scale(W, c2w, Ks, ok, j, max_px, window=SCALE_WINDOW)
             if s is not None and abs(s[0]) > math.log(max_ratio) and abs(s[0]) > 4 * s[1]:
                 why[j] = (f"the {s[2]} tracks seen both before and after frame {j} put the frames after it at "
                           f"{math.exp(s[0]):.3f}x the scale of those before it (median; more than {max_ratio:g}x "
@@ -1167,15 +1190,27 @@ def projection_jacobians(X: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor):
     return uv, z, J_pose, J_X
 
 
-def _pose_couplings(t: torch.Tensor, var: torch.Tensor):
-    """Pairs (a, b) of observations of one track, each with itself included, both of moving frames (``var`` [O]):
-    where the Schur complement couples two poses.  t [O] track ids -> (pa [P], pb [P]) long."""
-    order = torch.argsort(t, stable=True)
-    a, b = _same_track_pairs(t[order])
-    diag = torch.arange(len(t))
-    pa, pb = order[torch.cat([diag, a, b])], order[torch.cat([diag, b, a])]
-    keep = var[pa] & var[pb]
-    return pa[keep], pb[keep]
+def _pose_couplings(t: torch.Tensor, var: torch.Tensor, max_pairs: int = 1 << 18) -> list:
+    """Where the Schur complement couples two poses: every ordered pair of observations of one track (each with
+    itself included), both of moving frames (``var`` [O]).  The moving observations are grouped by track and the
+    tracks by length L, so that each group's L x L blocks come from one batched matrix product (a slow walk's
+    tracks run through a hundred frames: millions of pairs).  t [O] track ids -> [obs [B, L] long], each chunk
+    at most ``max_pairs`` pairs (B L^2)."""
+    o = torch.nonzero(var)[:, 0]
+    o = o[torch.argsort(t[o], stable=True)]
+    if len(o) == 0:
+        return []
+    ts = t[o]
+    start = torch.ones(len(ts), dtype=torch.bool)
+    start[1:] = ts[1:] != ts[:-1]
+    first = torch.nonzero(start)[:, 0]  # [n] where each track's run begins
+    length = torch.diff(first, append=torch.tensor([len(ts)]))
+    out = []
+    for L in torch.unique(length).tolist():
+        idx = o[first[length == L][:, None] + torch.arange(L)]  # [B, L] the observations of its tracks
+        per = max(1, max_pairs // (L * L))
+        out += [idx[k:k + per] for k in range(0, len(idx), per)]
+    return out
 
 
 def _normal_equations(r, front, Jp, Jx, c, var, t, nF: int, nX: int, delta: float):
@@ -1192,15 +1227,20 @@ def _normal_equations(r, front, Jp, Jx, c, var, t, nF: int, nX: int, delta: floa
     return g_p, g_x, H_pp, H_xx, Jpw.transpose(1, 2) @ Jx
 
 
-def _reduced_camera_system(H_pp, H_xx, H_px, lam: float, c, t, pa, pb, nF: int):
+def _reduced_camera_system(H_pp, H_xx, H_px, lam: float, c, t, blocks: list, nF: int):
     """The points eliminated (Schur complement; each point's 3x3 block inverted on its own), with Levenberg-
-    Marquardt damping ``lam``.  -> S [6nF,6nF] the reduced camera matrix, Hxi [nX,3,3] the damped points'
-    inverse blocks, Y [O,6,3] = H_px Hxi (for the right-hand side and the points' back-substitution)."""
+    Marquardt damping ``lam``; ``blocks`` the tracks' observations as :func:`_pose_couplings` groups them.
+    -> S [6nF,6nF] the reduced camera matrix, Hxi [nX,3,3] the damped points' inverse blocks, Y [O,6,3] =
+    H_px Hxi (for the right-hand side and the points' back-substitution)."""
     Dp = torch.diag_embed(H_pp.diagonal(dim1=1, dim2=2) * lam + 1e-9)
     Hxi = torch.linalg.inv(H_xx + torch.diag_embed(H_xx.diagonal(dim1=1, dim2=2) * lam + 1e-9))  # [n,3,3]
     Y = H_px @ Hxi[t]  # [O,6,3]
-    S = torch.zeros(nF * nF, 6, 6, dtype=H_pp.dtype).index_add_(0, c[pa] * nF + c[pb],
-                                                               -Y[pa] @ H_px[pb].transpose(1, 2))
+    S = torch.zeros(nF * nF, 6, 6, dtype=H_pp.dtype)
+    for idx in blocks:  # a track's observations l, m couple poses c_l, c_m by -Y_l H_m^T
+        B, L = idx.shape
+        YH = -(Y[idx].reshape(B, 6 * L, 3) @ H_px[idx].reshape(B, 6 * L, 3).transpose(1, 2))  # [B, 6L, 6L]
+        at = (c[idx][:, :, None] * nF + c[idx][:, None, :]).reshape(-1)  # [B L L]
+        S.index_add_(0, at, YH.view(B, L, 6, L, 6).transpose(2, 3).reshape(-1, 6, 6))
     S = S.view(nF, nF, 6, 6)
     S[range(nF), range(nF)] += H_pp + Dp
     return S.permute(0, 2, 1, 3).reshape(6 * nF, 6 * nF), Hxi, Y
@@ -1232,7 +1272,7 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
         return c2w, X, {"obs": int(len(t)), "tracks": int(len(torch.unique(t))), "frames": int(len(t) > 0),
                         "steps": 0, "cost": [0.0, 0.0], "median_px": [0.0, 0.0], "seconds": 0.0,
                         "stopped": "nothing to solve"}
-    pa, pb = _pose_couplings(t, var)
+    blocks = _pose_couplings(t, var)
 
     def residuals(c2w, X):
         uv_hat, z, Jp, Jx = projection_jacobians(X[t], c2w[f], Ks[f])
@@ -1249,7 +1289,7 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
     for _ in range(iters):
         g_p, g_x, H_pp, H_xx, H_px = _normal_equations(r, front, Jp, Jx, c, var, t, nF, len(X), delta)
         for tried in range(12):  # damping: raise lambda until a step lowers the cost
-            S, Hxi, Y = _reduced_camera_system(H_pp, H_xx, H_px, lam, c, t, pa, pb, nF)
+            S, Hxi, Y = _reduced_camera_system(H_pp, H_xx, H_px, lam, c, t, blocks, nF)
             b = g_p - torch.zeros(nF, 6, dtype=X.dtype).index_add_(0, c[var], (Y @ g_x[t][..., None])[var, :, 0])
             dp = -torch.linalg.solve(S, b.reshape(-1)).view(nF, 6)
             Bdp = torch.zeros(len(X), 3, dtype=X.dtype).index_add_(
@@ -1301,12 +1341,12 @@ def pose_covariance(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: tor
     col = torch.full((len(c2w),), -1, dtype=torch.long)
     col[frames] = torch.arange(nF)
     c, var = col[f], col[f] >= 0
-    pa, pb = _pose_couplings(t, var)
+    blocks = _pose_couplings(t, var)
     uv_hat, z, Jp, Jx = projection_jacobians(X[t], c2w[f], Ks[f])
     front = z > 1e-6
     r = torch.where(front[:, None], uv_hat - uv, torch.zeros_like(uv))
     _, _, H_pp, H_xx, H_px = _normal_equations(r, front, Jp, Jx, c, var, t, nF, len(X), delta)
-    S, _, _ = _reduced_camera_system(H_pp, H_xx, H_px, 0.0, c, t, pa, pb, nF)
+    S, _, _ = _reduced_camera_system(H_pp, H_xx, H_px, 0.0, c, t, blocks, nF)
     R, C = c2w[frames, :3, :3], c2w[frames, :3, 3]
     scale = torch.zeros(nF, 6, dtype=torch.float64)
     scale[:, :3] = ((C - c2w[fixed, :3, 3])[:, None, :] @ R)[:, 0]  # rho of the centres moving away: R^T (C - C_g)
@@ -2304,6 +2344,7 @@ class Optimiser:
         self.point_angle: torch.Tensor | None = None  # [tracks.n] their triangulation angles (deg)
         self.bounds_note: str | None = None  # a change of the bounds, for the next log entry (check_bounds)
         self._drawn_from = None  # the edge set whose matches are concatenated for drawing (see draw)
+        self._edge_tracks = None  # (edges, their match tuples, Tracks): what edge_tracks last built
         self.active: list = []  # training frames registered so far, in the order they joined
         self.keyframes: list | None = None  # the training frames that join the chain (choose_keyframes); None: all
         self.deferred: dict = {}  # frame -> why it failed its check (retried later; unregistered if it never passes)
@@ -2583,12 +2624,21 @@ class Optimiser:
         w_angle = (self.point_angle[T.track[obs]] / self.cfg.ds_angle_deg).clamp(max=1.0)
         return w_angle / (1.0 + (r / self.cfg.ba_huber_px) ** 2)
 
+    def edge_tracks(self) -> Tracks:
+        """:func:`build_tracks` of every training edge, kept until the edges or their matches change: it is asked
+        for several times a frame, and a long run's match graph holds a million matches (a 300-frame walk)."""
+        ms = [self.pairs.get((min(a, b), max(a, b))) for a, b in self.edges]
+        c = self._edge_tracks
+        if c is None or c[0] != self.edges or len(c[1]) != len(ms) or any(x is not y for x, y in zip(c[1], ms)):
+            self._edge_tracks = (list(self.edges), ms, build_tracks(self.pairs, self.edges))
+        return self._edge_tracks[2]
+
     def update_tracks(self, posed: list):
         """Rebuild the tracks from every training edge and triangulate them from the ``posed`` frames (as
         incremental SfM re-triangulates after each registration); the points restart from the current poses."""
         if not self.cfg.tracks:
             return
-        T = build_tracks(self.pairs, self.edges)
+        T = self.edge_tracks()
         X, valid, angle = triangulate_tracks(T, self.poses().detach(), self.Ks, posed, self.cfg.track_max_px,
                                              self.cfg.track_min_angle_deg, return_angle=True)
         keep = valid[T.track] if T.n else torch.zeros(0, dtype=torch.bool)
@@ -3320,7 +3370,7 @@ class Optimiser:
                  "registered": [len(before), len(before)], "kept": False}
         if len(before) >= 2 and todo:
             t0, P0, info0 = time.perf_counter(), self.poses().detach().clone(), dict(self.init_info)
-            T, placed = build_tracks(self.pairs, self.edges), list(before)
+            T, placed = self.edge_tracks(), list(before)
             while todo:
                 X, valid = triangulate_tracks(T, self.poses().detach(), self.Ks, placed, cfg.track_max_px,
                                               cfg.track_min_angle_deg)
@@ -3394,7 +3444,7 @@ class Optimiser:
         ``name``): the first round's cost and median residual before, the last round's after, and how far each
         round turned the poses."""
         cfg, P0, n_rounds = self.cfg, self.poses().detach(), rounds or self.cfg.polish_rounds
-        T = build_tracks(self.pairs, self.edges)
+        T = self.edge_tracks()
         entry = {"frame": self.N - 1 if name == "polish" else max(frames), "stage": name, "iterations": 0,
                  "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}
         if len(frames) >= 2 and T.n:
@@ -3485,7 +3535,7 @@ class Optimiser:
         self.densified = dict(s.get("densified", {}))
         self.judge = dict(s.get("judge", {}))
         self.rejected = dict(s.get("rejected", {}))
-        self._drawn_from = None
+        self._drawn_from = self._edge_tracks = None
         self.test_edges = [tuple(e) for e in s["test_edges"]]
         self.done_frames, self.log, self.stage_count = s["done_frames"], list(s["log"]), s["stage_count"]
         self.finished = s["finished"]

@@ -13,6 +13,7 @@ from ctnerf_lite.ctnerf import (
     reproject,
     reprojection_error,
     reprojection_loss,
+    sampson_px,
     select_sparse,
 )
 from data_tools.synth import true_matches
@@ -142,6 +143,24 @@ def test_epipolar_error_zero_on_truth_scale_free_and_gradients():
     assert torch.autograd.gradcheck(loss, (xi1, xi2), eps=1e-7, atol=1e-5)
 
 
+def test_sampson_px_of_one_camera_pair_equals_the_per_match_batch():
+    """Poses and K given once ([4,4], [3,3]) take one F for all matches: the same distances and gradients as the
+    same cameras repeated per match."""
+    K, c2w1, c2w2, q, z, _, _ = _problem()
+    p = reproject(q, z, c2w1, c2w2, K) + torch.randn(len(q), 2, generator=torch.Generator().manual_seed(2),
+                                                      dtype=torch.float64)
+    M = len(q)
+    xi = [torch.zeros(6, dtype=torch.float64, requires_grad=True) for _ in range(2)]
+    one = sampson_px(q, p, compose_update(c2w1, xi[0]), c2w2, K, K)
+    one.sum().backward()
+    g1 = xi[0].grad.clone()
+    xi[0].grad = None
+    batch = sampson_px(q, p, compose_update(c2w1, xi[0]).expand(M, 4, 4), c2w2.expand(M, 4, 4), K.expand(M, 3, 3))
+    batch.sum().backward()
+    assert torch.allclose(one, batch, rtol=1e-12, atol=1e-12) and torch.allclose(g1, xi[0].grad, rtol=1e-9)
+    assert float(sampson_px(q, p, c2w1, c2w1, K).abs().max()) == 0.0  # no baseline: 0, as per match
+
+
 def test_epipolar_error_without_baseline_is_zero_and_finite():
     """A new pose started at P_{i-1} has no baseline: the term must be 0 with finite gradients, not NaN."""
     K, c2w1, _, q, z, p, conf = _problem()
@@ -235,6 +254,40 @@ def test_build_tracks_merges_pairs_and_drops_conflicts():
     long = next(v for v in tracks.values() if len(v) == 3)
     assert [long[k] for k in (0, 1, 2)] == a
     assert build_tracks(pairs, [(0, 1)]).n == 3  # with one edge only, every match is its own track
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_same_track_pairs_equals_every_pair_of_each_track(seed):
+    """Every pair of positions of one track, ordered by offset and then position, as a brute-force double loop
+    lists them (tracks of length 1 to 60, as a slow walk's long ones)."""
+    from ctnerf_lite.ctnerf import _same_track_pairs
+
+    rng = np.random.default_rng(seed)
+    ts = torch.as_tensor(np.repeat(np.arange(40), rng.integers(1, 61, 40)))
+    ref = sorted(((b - a, a), (a, b)) for a in range(len(ts)) for b in range(a + 1, len(ts)) if ts[a] == ts[b])
+    a, b = _same_track_pairs(ts)
+    assert list(zip(a.tolist(), b.tolist())) == [pair for _, pair in ref]
+    a, b = _same_track_pairs(torch.zeros(0, dtype=torch.long))
+    assert len(a) == len(b) == 0
+
+
+def test_edge_tracks_are_rebuilt_when_the_edges_or_their_matches_change():
+    """The optimiser's cached tracks equal build_tracks of its edges after each kind of change."""
+    from ctnerf_lite.ctnerf import Optimiser, build_tracks
+
+    a = [[10.5, 20.5], [11.5, 21.5], [12.5, 22.5]]
+    opt = Optimiser(np.zeros((3, 8, 8, 3), np.float32), np.eye(3), get_config("smoke"), None)
+    opt.pairs = {(0, 1): _pair([a[0]], [a[1]]), (1, 2): _pair([a[1]], [a[2]])}
+
+    def same(T, U):
+        return T.n == U.n and all(torch.equal(x, y) for x, y in ((T.frame, U.frame), (T.uv, U.uv), (T.track, U.track)))
+
+    for edges in ([(0, 1)], [(0, 1), (1, 2)], [(1, 2)]):  # an edge added, then one dropped
+        opt.edges = list(edges)
+        assert same(opt.edge_tracks(), build_tracks(opt.pairs, opt.edges))
+    assert opt.edge_tracks() is opt.edge_tracks()  # nothing changed: the same tracks, not built again
+    opt.pairs[(1, 2)] = _pair([a[1], [5.5, 5.5]], [a[2], [6.5, 6.5]])  # the edge's matches replaced (densify)
+    assert opt.edge_tracks().n == 2 and same(opt.edge_tracks(), build_tracks(opt.pairs, opt.edges))
 
 
 @pytest.mark.parametrize("lo, hi", [(-40, 16 * 64 * 400), (0, 1 << 22)])  # packed keys; too wide: numpy's rows

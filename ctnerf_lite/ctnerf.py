@@ -2044,6 +2044,22 @@ def twoview_floor(key: tuple, pairs: dict, Ks, cache: dict) -> float | None:
     return cache[key]
 
 
+def twoview_floors(keys, pairs: dict, Ks, cache: dict) -> None:
+    """:func:`twoview_floor` of every edge in ``keys`` not yet in ``cache``, fitted on torch's threads at once
+    (OpenCV's fits release the interpreter; a 300-frame walk's final verdict fits ~4000 edges, 6 fits each)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    todo = sorted({k for k in keys if k not in cache})
+    workers = max(1, min(torch.get_num_threads(), len(todo)))
+    if workers == 1:
+        for k in todo:
+            twoview_floor(k, pairs, Ks, cache)
+        return
+    with ThreadPoolExecutor(workers) as ex:
+        found = list(ex.map(lambda k: twoview_floor(k, pairs, Ks, {}), todo))
+    cache.update(zip(todo, found))
+
+
 def twoview_check(recs: list, Ks, pairs: dict, ratio: float, min_px: float, run_share: float = 0.25,
                   cache: dict | None = None) -> list:
     """Do the poses explain each match set as well as its own two-view geometry does?  An edge *disagrees* when the
@@ -2063,6 +2079,8 @@ def twoview_check(recs: list, Ks, pairs: dict, ratio: float, min_px: float, run_
     cache = {} if cache is None else cache
     Ks = torch.as_tensor(np.asarray(Ks))
     ok = {r["frame"] for r in recs if r["registered"]}
+    twoview_floors([(min(r["frame"], e), max(r["frame"], e)) for r in recs if r["registered"] for e in r["edges"]],
+                   pairs, Ks, cache)
     bad, seen = {}, {}  # (i, j) -> (pose px, floor px) of the disagreeing edges; every judged edge
     for r in recs:
         if not r["registered"]:

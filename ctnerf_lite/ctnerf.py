@@ -1776,20 +1776,23 @@ def frame_quality(c2w, Ks, pairs: dict, edges: list, frames: list, max_sampson_p
     geometry is below ``max_sampson_px``; otherwise the record says why.  -> [{"frame", "matches", "edges",
     "sampson_px_median", "sampson_px_p90", "registered", "reason"}].
     """
-    out = []
+    out, of, px = [], {}, {}  # of: frame -> its edges in order; px: an edge's distances, for both its frames
+    for a, b in edges:
+        for k in {a, b}:
+            of.setdefault(k, []).append((a, b))
     for i in frames:
         ds, n, nb, per = [], 0, [], {}
-        for a, b in edges:
-            if i not in (a, b):
-                continue
+        for a, b in of.get(i, []):
             key = (min(a, b), max(a, b))
             if key not in pairs or len(pairs[key][0]) == 0:
                 continue
             q, p, _ = pairs[key]
             n += len(q)
             nb.append(b if a == i else a)
-            with torch.no_grad():
-                ds.append(sampson_px(q, p, c2w[key[0]], c2w[key[1]], Ks[key[0]], Ks[key[1]]))
+            if key not in px:
+                with torch.no_grad():
+                    px[key] = sampson_px(q, p, c2w[key[0]], c2w[key[1]], Ks[key[0]], Ks[key[1]])
+            ds.append(px[key])
             per[nb[-1]] = round(float(ds[-1].median()), 3)
         rec = {"frame": int(i), "matches": int(n), "edges": sorted(set(int(k) for k in nb))}
         rec["edge_matches"] = [len(pairs[(min(i, e), max(i, e))][0]) for e in rec["edges"]]  # per edge

@@ -1829,6 +1829,40 @@ def _union_find(nodes, links):
     return find
 
 
+def bridges(nodes, links) -> set:
+    """The links whose removal disconnects their two ends (Tarjan's low-link numbers, iterative; a link repeated,
+    either way round, is no bridge).  nodes, links [(a, b)] -> {(a, b)}."""
+    adj = {k: [] for k in nodes}
+    for n, (a, b) in enumerate(links):
+        adj.setdefault(a, []).append((b, n))
+        adj.setdefault(b, []).append((a, n))
+    disc, low, out = {}, {}, set()
+    for s in adj:
+        if s in disc:
+            continue
+        disc[s] = low[s] = len(disc)
+        stack = [(s, -1, iter(adj[s]))]  # (node, the link it was reached by, its links still to look at)
+        while stack:
+            v, via, todo = stack[-1]
+            for w, n in todo:
+                if n == via:
+                    continue
+                if w in disc:
+                    low[v] = min(low[v], disc[w])
+                else:
+                    disc[w] = low[w] = len(disc)
+                    stack.append((w, n, iter(adj[w])))
+                    break
+            else:
+                stack.pop()
+                if stack:
+                    u = stack[-1][0]
+                    low[u] = min(low[u], low[v])
+                    if low[v] > disc[u]:
+                        out.add(via)
+    return {tuple(links[n]) for n in out}
+
+
 def contested_links(frames, joins, off: dict) -> dict:
     """The links that alone join two parts of a reconstruction while another link between the same two parts
     disagrees with the poses: the bridges of the graph of agreeing links ``joins`` {(a, b): ...} over ``frames``,
@@ -1840,12 +1874,14 @@ def contested_links(frames, joins, off: dict) -> dict:
     poses at 0.27 px and the true ones at 0.28 px (a plane's two-view ambiguity), while link 20-22 sat at 2.51 px.
     On the 58 other runs kept from the suite and its held-out seeds, the worst link crossing a lone one sits at
     1.06 px (lego_orbit: 11-13, 20 matches, against 12-13), hence cfg.link_contest_px 2."""
-    whole = _union_find(frames, joins)
+    if not off:  # nothing disagrees: nothing to contest
+        return {}
+    whole, lone = _union_find(frames, joins), bridges(frames, list(joins))
     out = {}
     for e in joins:
-        find = _union_find(frames, [x for x in joins if x != e])
-        if find(e[0]) == find(e[1]):
+        if e not in lone:
             continue  # another path joins its ends: not a bridge
+        find = _union_find(frames, [x for x in joins if x != e])
         crossing = [x for x in off if whole(x[0]) == whole(e[0]) == whole(x[1]) and
                     {find(x[0]), find(x[1])} == {find(e[0]), find(e[1])}]
         if crossing:

@@ -1102,6 +1102,36 @@ def test_connected_check_a_contested_lone_link_does_not_join_parts(cross_px, ins
     assert all(r["registered"] for r in connected_check(recs(), link_max_px=0.5, contest_px=0.0))
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_bridges_and_contested_links_equal_removing_each_link_in_turn(seed):
+    """Tarjan's bridges against the definition (a link whose removal separates its ends, by union-find), on random
+    graphs with repeated and reversed links and several components; contested_links, which now looks only at the
+    bridges, against the same definition applied to every link."""
+    from ctnerf_lite.ctnerf import _union_find, bridges, contested_links
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(5, 30))
+    links = [(int(a), int(a) + int(rng.integers(1, 4))) for a in rng.integers(0, n - 3, int(rng.integers(3, 2 * n)))]
+    links += [(b, a) for a, b in links[:2]]  # a link repeated the other way round is no bridge
+    without = [_union_find(range(n), links[:k] + links[k + 1:]) for k in range(len(links))]
+    ref = {e for k, e in enumerate(links) if without[k](e[0]) != without[k](e[1])}
+    assert ref  # the random graphs do have bridges
+    assert bridges(range(n), links) == ref
+    joins = dict.fromkeys(dict.fromkeys(links))
+    off = {(int(a), int(a) + int(rng.integers(2, 6))): 2.5 for a in rng.integers(0, n - 6, 4)}
+    whole, want = _union_find(range(n), joins), {}
+    for e in joins:
+        find = _union_find(range(n), [x for x in joins if x != e])
+        if find(e[0]) == find(e[1]):
+            continue
+        cross = [x for x in off if whole(x[0]) == whole(e[0]) == whole(x[1])
+                 and {find(x[0]), find(x[1])} == {find(e[0]), find(e[1])}]
+        if cross:
+            want[e] = sorted(cross)
+    assert contested_links(range(n), joins, off) == want
+    assert contested_links(range(n), joins, {}) == {}
+
+
 @pytest.mark.parametrize("matches, joined", [(30, False), (50, True)])
 def test_connected_check_a_far_weak_link_does_not_join_parts(matches, joined):
     """Two chains, frames 0-5 and 10-13, tied only by one link 2-12 (ten frames apart): with fewer verified matches

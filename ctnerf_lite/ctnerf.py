@@ -831,6 +831,15 @@ def build_tracks(pairs: dict, edges: list, min_len: int = 2) -> Tracks:
                   torch.as_tensor(new_id[label[keep]], dtype=torch.long), int(good.sum()))
 
 
+def _runs(ts: torch.Tensor):
+    """Runs of equal values in ``ts`` [O] (track ids sorted so a track's observations are adjacent; not empty).
+    -> (first [n] where each run begins, length [n])."""
+    start = torch.ones(len(ts), dtype=torch.bool)
+    start[1:] = ts[1:] != ts[:-1]
+    first = torch.nonzero(start)[:, 0]
+    return first, torch.diff(first, append=torch.tensor([len(ts)]))
+
+
 def _same_track_pairs(ts: torch.Tensor):
     """Every pair (a, b), a < b, of positions in ``ts`` (track ids sorted so a track's observations are adjacent)
     that belong to one track, by offset b - a = 1, 2, ...  At offset k only the positions with k more of their
@@ -839,10 +848,7 @@ def _same_track_pairs(ts: torch.Tensor):
     A_, B_ = [torch.zeros(0, dtype=torch.long)], [torch.zeros(0, dtype=torch.long)]
     if len(ts) == 0:
         return A_[0], B_[0]
-    start = torch.ones(len(ts), dtype=torch.bool)
-    start[1:] = ts[1:] != ts[:-1]
-    first = torch.nonzero(start)[:, 0]  # [n] where each track begins
-    length = torch.diff(first, append=torch.tensor([len(ts)]))  # [n]
+    first, length = _runs(ts)  # [n] where each track begins, its length
     run = torch.repeat_interleave(torch.arange(len(first)), length)  # [O] the run (track) of each position
     after = first[run] + length[run] - 1 - torch.arange(len(ts))  # [O] positions of its track after it
     a = torch.nonzero(after >= 1)[:, 0]
@@ -1201,10 +1207,7 @@ def _pose_couplings(t: torch.Tensor, var: torch.Tensor, max_pairs: int = 1 << 18
     if len(o) == 0:
         return []
     ts = t[o]
-    start = torch.ones(len(ts), dtype=torch.bool)
-    start[1:] = ts[1:] != ts[:-1]
-    first = torch.nonzero(start)[:, 0]  # [n] where each track's run begins
-    length = torch.diff(first, append=torch.tensor([len(ts)]))
+    first, length = _runs(ts)
     out = []
     for L in torch.unique(length).tolist():
         idx = o[first[length == L][:, None] + torch.arange(L)]  # [B, L] the observations of its tracks

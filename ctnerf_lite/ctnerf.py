@@ -2088,7 +2088,7 @@ def twoview_floor(key: tuple, pairs: dict, Ks, cache: dict) -> float | None:
 
 def twoview_floors(keys, pairs: dict, Ks, cache: dict) -> None:
     """:func:`twoview_floor` of every edge in ``keys`` not yet in ``cache``, fitted on torch's threads at once
-    (OpenCV's fits release the interpreter; a 300-frame walk's final verdict fits ~4000 edges, 6 fits each)."""
+    (OpenCV's fits release the interpreter; a 300-frame walk's final verdict fits ~10,000 edges, 6 fits each)."""
     from concurrent.futures import ThreadPoolExecutor
 
     todo = sorted({k for k in keys if k not in cache})

@@ -708,9 +708,10 @@ def sampson_px(q: torch.Tensor, p: torch.Tensor, c2w1: torch.Tensor, c2w2: torch
     """
     from kornia.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_epipolar_distance
 
-    M = len(q)
     if c2w1.dim() == c2w2.dim() == K.dim() == 2 and (K2 is None or K2.dim() == 2):
-        M, q, p = 1, q[None], p[None]  # one pair of cameras: one F for every match ([1,M,2] points)
+        M, q, p = 1, q[None], p[None]  # one pair of cameras: one F for every match ([1, M, 2] points)
+    else:
+        M, q, p = len(q), q[:, None], p[:, None]  # a pair of cameras per match ([M, 1, 2] points)
     c2w1, c2w2 = c2w1.expand(M, 4, 4), c2w2.expand(M, 4, 4)
     # no baseline (e.g. a new pose started at P_{i-1}): no epipolar geometry, so those matches count 0 and
     # get no gradient; a stand-in pose keeps the arithmetic finite
@@ -721,11 +722,8 @@ def sampson_px(q: torch.Tensor, p: torch.Tensor, c2w1: torch.Tensor, c2w2: torch
     w1, w2 = torch.linalg.inv(c2w1), torch.linalg.inv(c2w2)  # world-to-camera
     E = essential_from_Rt(w1[:, :3, :3], w1[:, :3, 3:], w2[:, :3, :3], w2[:, :3, 3:])  # [M,3,3]
     K1b, K2b = K.expand(M, 3, 3), (K if K2 is None else K2).expand(M, 3, 3)
-    if q.dim() == 3:  # [1,M,2]
-        d2 = sampson_epipolar_distance(q, p, fundamental_from_essential(E, K1b, K2b), squared=True)[0]  # [M]
-        return torch.where(valid, torch.sqrt(d2 + 1e-8), torch.zeros_like(d2))
-    d2 = sampson_epipolar_distance(q[:, None], p[:, None], fundamental_from_essential(E, K1b, K2b), squared=True)
-    return torch.where(valid, torch.sqrt(d2[:, 0] + 1e-8), torch.zeros_like(d2[:, 0]))
+    d2 = sampson_epipolar_distance(q, p, fundamental_from_essential(E, K1b, K2b), squared=True).reshape(-1)  # [M]
+    return torch.where(valid, torch.sqrt(d2 + 1e-8), torch.zeros_like(d2))
 
 
 def epipolar_error(q: torch.Tensor, p: torch.Tensor, conf: torch.Tensor, c2w1: torch.Tensor, c2w2: torch.Tensor,

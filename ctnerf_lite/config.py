@@ -80,6 +80,10 @@ class Config:
     """t_m: minimum match confidence."""
     n_s_total: int = 256
     """Correspondences drawn per iteration over all pairs in E (N_s = n_s_total / len(E))."""
+    draw_every_edge: bool = False
+    """When E has more (directed) edges with matches than n_s_total (N_s below one): True draws one match from
+    every edge (2|E| correspondences an iteration: ~20,000 at a 300-frame walk's end); False draws one from each
+    of n_s_total edges picked at random every iteration (the paper's n_s_total in all)."""
     reproj_weight: float = 0.0
     """Weight of the paper's reprojection loss L_rp (matches back-projected with the *rendered* depth) against the
     photometric loss (the paper: 1).  Default 0: on the development suite the field's depth errors made it bias

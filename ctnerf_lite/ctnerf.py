@@ -649,14 +649,21 @@ def select_sparse(q, p, conf, n_m: int = 10000, t_m: float = 0.2, seed: int = 0)
     return q[keep], p[keep], conf[keep]
 
 
-def draw_correspondences(pairs: list, n_total: int = 256, generator=None) -> list:
+def draw_correspondences(pairs: list, n_total: int = 256, generator=None, every_edge: bool = False) -> list:
     """Draw N_s = n_total / len(E) matches from each pair (with replacement when a pair has fewer).
 
-    pairs: [(q [M,2], p [M,2], conf [M]) torch tensors] -> the same list of subsets.
+    Where more pairs have matches than ``n_total`` (N_s below one), one match from each of ``n_total`` pairs picked
+    at random (``every_edge``: one from every pair instead).
+    pairs: [(q [M,2], p [M,2], conf [M]) torch tensors] -> the same list of subsets (empty for pairs not picked).
     """
     if not pairs:
         return []
     n_s = max(1, n_total // len(pairs))
+    nz = [k for k, m in enumerate(pairs) if len(m[0])]
+    if n_s == 1 and len(nz) > n_total and not every_edge:
+        picked, idx = _pick_edges(torch.as_tensor([len(pairs[k][0]) for k in nz]), n_total, generator)
+        got = dict(zip((nz[k] for k in picked.tolist()), idx.tolist()))
+        return [tuple(x[[got[k]]] if k in got else x[:0] for x in m) for k, m in enumerate(pairs)]
     out = []
     for q, p, c in pairs:
         if len(q) == 0:
@@ -665,6 +672,15 @@ def draw_correspondences(pairs: list, n_total: int = 256, generator=None) -> lis
         idx = torch.randint(0, len(q), (n_s,), generator=generator)
         out.append((q[idx], p[idx], c[idx]))
     return out
+
+
+def _pick_edges(sizes: torch.Tensor, n: int, generator=None):
+    """``n`` of the edges (without replacement, in edge order) and one match index of each, uniform.
+    sizes [E] (each > 0, E > n) -> (edges [n], match index [n] within each edge)."""
+    picked = torch.randperm(len(sizes), generator=generator)[:n].sort().values
+    m = sizes[picked]
+    u = torch.rand(n, generator=generator, dtype=torch.float64)
+    return picked, torch.minimum((u * m).long(), m - 1)
 
 
 def reproject(q: torch.Tensor, z: torch.Tensor, c2w1: torch.Tensor, c2w2: torch.Tensor, K: torch.Tensor,
@@ -2620,25 +2636,32 @@ class Optimiser:
         return loss, l_rp
 
     def draw(self, both: list):
-        """N_s matches from each directed edge (a, b) of ``both``: the draws of :func:`draw_correspondences` (the
-        same random numbers), gathered at once from the edges' matches concatenated once per edge set (a long
-        sequence has hundreds of edges; per-edge indexing in Python dominated global BA).
+        """N_s matches from each directed edge (a, b) of ``both``, or (N_s below one and not
+        cfg.draw_every_edge) one from each of n_s_total edges picked at random: the draws of
+        :func:`draw_correspondences` (the same random numbers), gathered at once from the edges' matches
+        concatenated once per edge set (a long sequence has thousands of edges; per-edge indexing in Python
+        dominated global BA).
         -> (q [M,2] in frame a, p [M,2] in frame b, conf [M], a [M], b [M]) or None when no edge has matches."""
         key = tuple(both)
         if self._drawn_from is None or self._drawn_from[0] != key:
             ms = [self.pair(a, b) for a, b in both]
-            sizes = [len(m[0]) for m in ms]
-            offsets = np.cumsum([0] + sizes[:-1]).tolist()
+            sizes = torch.as_tensor([len(m[0]) for m in ms], dtype=torch.long)  # [E]
+            offsets = torch.cumsum(sizes, 0) - sizes  # [E]
             cat = [torch.cat([m[n] for m in ms]) for n in range(3)]  # q [S,2], p [S,2], conf [S]
             ends = torch.as_tensor(both, dtype=torch.long).reshape(-1, 2)  # [E, 2]
-            self._drawn_from = (key, sizes, offsets, *cat, ends)
-        _, sizes, offsets, Q, P, C, ends = self._drawn_from
-        nz = [k for k, n in enumerate(sizes) if n]
-        if not nz:
+            self._drawn_from = (key, sizes, offsets, torch.nonzero(sizes)[:, 0], *cat, ends)
+        _, sizes, offsets, nz, Q, P, C, ends = self._drawn_from
+        if len(nz) == 0:
             return None
         n_s = max(1, self.cfg.n_s_total // len(both))
-        idx = torch.cat([torch.randint(0, sizes[k], (n_s,), generator=self.gen) + offsets[k] for k in nz])
-        e = torch.as_tensor(nz).repeat_interleave(n_s)
+        if n_s == 1 and len(nz) > self.cfg.n_s_total and not self.cfg.draw_every_edge:  # a long run's global BA
+            picked, k = _pick_edges(sizes[nz], self.cfg.n_s_total, self.gen)
+            e = nz[picked]
+            idx = offsets[e] + k
+        else:
+            sz, off = sizes.tolist(), offsets.tolist()
+            idx = torch.cat([torch.randint(0, sz[k], (n_s,), generator=self.gen) + off[k] for k in nz.tolist()])
+            e = nz.repeat_interleave(n_s)
         return Q[idx], P[idx], C[idx], ends[e, 0], ends[e, 1]
 
     def sparse_terms(self, frames: set, alpha) -> torch.Tensor:

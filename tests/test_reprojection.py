@@ -93,15 +93,19 @@ def test_select_sparse_and_draw():
 
 
 
+@pytest.mark.parametrize("every_edge", [False, True])
 @pytest.mark.parametrize("n_edges", [1, 3, 200])
-def test_optimiser_draw_equals_draw_correspondences(n_edges):
+def test_optimiser_draw_equals_draw_correspondences(n_edges, every_edge):
     """The optimiser's batched draw gives exactly what draw_correspondences gives from the same generator state,
-    concatenated in edge order with the frames of each match (an edge without matches contributes nothing)."""
+    concatenated in edge order with the frames of each match (an edge without matches contributes nothing).
+    200 edges are 400 directed ones, more than n_s_total = 256: one match from each of 256 of them, or from each
+    of them (``draw_every_edge``)."""
     from ctnerf_lite.ctnerf import Optimiser
 
     rng = np.random.default_rng(1)
     N = n_edges + 2
-    opt = Optimiser(np.zeros((N, 8, 8, 3), np.float32), np.eye(3), get_config("smoke"), None)
+    cfg = get_config("smoke").replace(draw_every_edge=every_edge)
+    opt = Optimiser(np.zeros((N, 8, 8, 3), np.float32), np.eye(3), cfg, None)
     edges = [(k, k + 1 + k % 2) for k in range(n_edges)]
     for n, e in enumerate(edges):
         m = 0 if (n == 1 and n_edges > 1) else int(rng.integers(1, 40))  # edge 1 has no matches
@@ -111,13 +115,46 @@ def test_optimiser_draw_equals_draw_correspondences(n_edges):
         g = torch.Generator().manual_seed(int(rng.integers(1 << 30)))
         opt.gen.set_state(g.get_state())
         q, p, c, a, b = opt.draw(both)
-        ref = draw_correspondences([opt.pair(i, j) for i, j in both], opt.cfg.n_s_total, g)
+        ref = draw_correspondences([opt.pair(i, j) for i, j in both], opt.cfg.n_s_total, g, every_edge)
         keep = [(e, r) for e, r in zip(both, ref) if len(r[0])]
+        assert len(q) == (2 * (n_edges - 1) if (n_edges == 200 and every_edge) else 256 if n_edges == 200 else len(q))
         assert torch.equal(q, torch.cat([r[0] for _, r in keep])) and torch.equal(p, torch.cat([r[1] for _, r in keep]))
         assert torch.equal(c, torch.cat([r[2] for _, r in keep]))
         assert a.tolist() == [e[0] for e, r in keep for _ in range(len(r[0]))]
         assert b.tolist() == [e[1] for e, r in keep for _ in range(len(r[0]))]
         assert torch.equal(opt.gen.get_state(), g.get_state())  # the same random numbers were consumed
+
+
+def test_draw_below_one_per_edge_picks_n_total_distinct_edges_uniformly():
+    """N_s = n_total / len(E) below one: each draw takes one match from each of n_total distinct pairs (the
+    paper's n_total correspondences an iteration), every pair with matches as likely as any other, and each
+    drawn match is one of its pair's (uniform over them)."""
+    rng = np.random.default_rng(2)
+    E, n_total, rounds = 40, 10, 2000
+    sizes = [0 if k % 7 == 3 else int(rng.integers(1, 6)) for k in range(E)]  # some pairs without matches
+    pairs = [tuple(torch.arange(m * d, dtype=torch.float64).reshape(m, d) + 100 * k for d in (2, 2, 1))
+             for k, m in enumerate(sizes)]
+    pairs = [(q, p, c[:, 0]) for q, p, c in pairs]
+    g = torch.Generator().manual_seed(0)
+    picked = np.zeros(E)
+    which = {k: np.zeros(m) for k, m in enumerate(sizes)}
+    for _ in range(rounds):
+        out = draw_correspondences(pairs, n_total, g)
+        got = [k for k, o in enumerate(out) if len(o[0])]
+        assert len(got) == n_total and all(len(out[k][0]) == 1 and sizes[k] > 0 for k in got)
+        for k in got:
+            picked[k] += 1
+            r = int((out[k][2][0] - 100 * k).item())  # which of the pair's matches (conf = 100 k + index)
+            assert torch.equal(out[k][0][0], pairs[k][0][r]) and torch.equal(out[k][1][0], pairs[k][1][r])
+            which[k][r] += 1
+    live = np.array(sizes) > 0
+    expect = rounds * n_total / live.sum()  # ~588 picks per pair
+    assert (picked[~live] == 0).all() and np.abs(picked[live] - expect).max() < 5 * np.sqrt(expect)
+    for k in np.flatnonzero(live):
+        e = picked[k] / sizes[k]
+        assert np.abs(which[k] - e).max() < 5 * np.sqrt(e) + 1
+    every = draw_correspondences(pairs, n_total, g, every_edge=True)  # one from each pair with matches
+    assert [len(o[0]) for o in every] == [1 if m else 0 for m in sizes]
 
 
 def test_epipolar_error_zero_on_truth_scale_free_and_gradients():

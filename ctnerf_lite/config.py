@@ -171,6 +171,11 @@ class Config:
     polish_each_frame: bool = False
     """Also run that sparse BA after every frame's global BA (as incremental SfM does), before the field adapts
     (measured: lego 1.69 -> 2.79 deg, fern 0.49 -> 0.51 deg against the final one alone; off)."""
+    polish_restart: bool = True
+    """Run the final BA a second time from the rotations that robustly average every edge's own two-view rotation
+    (``Optimiser.averaged_start``) and keep the solution whose tracks' cost is lower."""
+    polish_restart_deg: float = 2.0
+    """The Cauchy scale (deg) of that rotation averaging: edges off by much more count for little."""
     polish_field_iters: int = 100
     """Field-only iterations after that polish (poses frozen), so that renders follow the polished poses."""
     match_upsample_below: int = 480
@@ -391,7 +396,7 @@ RANGES = {
     "scale_min_tracks": (0, 1 << 30), "scale_max_ratio": (0, INF),
     "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_still_deg": (0, INF),
     "polish_still_steps": (1, 1 << 20), "polish_max_sampson_px": (0, INF),
-    "polish_huber_sigma": (1e-3, INF), "polish_inlier_sigma": (1e-3, INF),
+    "polish_huber_sigma": (1e-3, INF), "polish_restart_deg": (1e-3, 180), "polish_inlier_sigma": (1e-3, INF),
     "reregister_min_inliers": (4, 1 << 30), "reregister_passes": (1, 1 << 10),
     "reregister_iters": (1, 1 << 20), "reregister_rounds": (1, 1 << 10),
     "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "match_max_width": (0, 1 << 16),
@@ -443,7 +448,7 @@ PRESETS: dict[str, Config] = {
 
 PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", init_loop_deg=0.0,
                       epipolar_weight=0.0, reproj_weight=1.0, bounds="fixed", rot_weight=0.0, tracks=False,
-                      ba_weight=0.0, ds_weight=0.0, polish_iters=0, reregister=False, defer=False,
+                      ba_weight=0.0, ds_weight=0.0, polish_iters=0, polish_restart=False, reregister=False, defer=False,
                       edge_max_sampson_px=0.0, keyframe_min_deg=0.0, background="black")
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
 edges only, tracking from P_{i-1}, the first rotations held at identity (so no loop check of them), no epipolar or

@@ -1188,6 +1188,68 @@ def track_noise_px(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, 
     return float((uv - tracks.uv[o].double()).norm(dim=-1).median())
 
 
+def track_cost(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, delta: float, max_px: float = 3.0,
+               min_angle_deg: float = 1.0, obs: torch.Tensor | None = None):
+    """How well poses explain the tracks, comparably between two pose sets: every track triangulated from
+    ``frames`` (:func:`triangulate_tracks`), then the Huber cost (``delta`` px) of the reprojection errors of its
+    observations in ``frames`` (``obs`` [O] bool: only those; None: every one of a valid track).  The scale does
+    not enter.  -> (cost, the observations of valid tracks [O] bool)."""
+    X, valid, _ = triangulate_tracks(tracks, c2w, Ks, frames, max_px, min_angle_deg, return_inliers=True)
+    use = valid[tracks.track] & torch.isin(tracks.frame, torch.as_tensor(list(frames), dtype=torch.long))
+    use = use if obs is None else use & obs
+    f = tracks.frame[use]
+    uv, z = project(X.double()[tracks.track[use]], c2w.detach().double()[f], Ks.double()[f])
+    r = torch.where(z > 1e-6, (uv - tracks.uv[use].double()).norm(dim=-1), torch.full_like(z, 1e3))
+    return float(huber(r, delta).sum()), use
+
+
+def rotation_averaging(R0: dict, rel: dict, fixed: int, scale_deg: float = 2.0, iters: int = 30) -> dict:
+    """Beyond the paper: the absolute rotations that best agree with relative ones, robustly (rotation averaging,
+    as global SfM starts): minimise sum_e w_e rho(|log(R_ab^T R_a^T R_b)|) over the frames' rotations, rho
+    Cauchy's, by iteratively reweighted Gauss-Newton on R_k <- R_k exp(omega_k) from R0, frame ``fixed`` held.
+    The scale is graduated, 16x ``scale_deg`` down to it (at most ``iters`` steps each): at the final scale alone a
+    start that a wrong edge turned 15 deg could not leave (the edges that contradict it weigh 1/57 there).  Far
+    from the incremental chain's history: a wrong relative rotation that a start once trusted is one vote among all
+    the edges, and Cauchy's weight all but drops it.
+
+    R0 {frame: [3,3]} the start, rel {(a, b): (R_ab [3,3] = R_a^T R_b, weight)}.  float64.  -> {frame: [3,3]}."""
+    R = {k: torch.as_tensor(v, dtype=torch.float64).clone() for k, v in R0.items()}
+    free = [k for k in sorted(R) if k != fixed]
+    E = [(a, b, m, w) for (a, b), (m, w) in rel.items() if a in R and b in R]
+    if not free or not E:
+        return R
+    order = sorted(R)
+    pos = {k: n for n, k in enumerate(order)}
+    Rs = torch.stack([R[k] for k in order])  # [F,3,3]
+    a = torch.tensor([pos[e[0]] for e in E])
+    b = torch.tensor([pos[e[1]] for e in E])
+    M = torch.stack([torch.as_tensor(e[2], dtype=torch.float64) for e in E])  # [E,3,3]
+    w0 = torch.tensor([float(e[3]) for e in E], dtype=torch.float64)
+    F, eye = len(order), torch.eye(3, dtype=torch.float64)
+    mov = torch.ones(F, dtype=torch.bool)
+    mov[pos[fixed]] = False
+    for c in [np.radians(scale_deg) * 2.0**k for k in (4, 3, 2, 1, 0)]:
+        for _ in range(iters):
+            Q = Rs[a].transpose(1, 2) @ Rs[b]  # [E,3,3]
+            r = so3_log(M.transpose(1, 2) @ Q)  # [E,3]; the update moves it by omega_b - Q^T omega_a
+            wr = w0 / (1.0 + (r.norm(dim=-1) / c) ** 2)  # [E]
+            H = torch.zeros(F, F, 3, 3, dtype=torch.float64)
+            g = torch.zeros(F, 3, dtype=torch.float64)
+            g.index_add_(0, b, wr[:, None] * r)
+            g.index_add_(0, a, -wr[:, None] * (Q @ r[..., None])[..., 0])
+            Ie = wr[:, None, None] * eye
+            H.index_put_((b, b), Ie, accumulate=True)
+            H.index_put_((a, a), Ie, accumulate=True)
+            H.index_put_((a, b), -wr[:, None, None] * Q, accumulate=True)
+            H.index_put_((b, a), -wr[:, None, None] * Q.transpose(1, 2), accumulate=True)
+            H = H[mov][:, mov].permute(0, 2, 1, 3).reshape(3 * len(free), 3 * len(free))
+            dx = -torch.linalg.solve(H + 1e-9 * torch.eye(len(H), dtype=torch.float64), g[mov].reshape(-1))
+            Rs[mov] = Rs[mov] @ so3_exp(dx.reshape(-1, 3))
+            if float(dx.abs().max()) < 1e-10:
+                break
+    return {k: Rs[pos[k]] for k in order}
+
+
 def projection_jacobians(X: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor):
     """Pinhole projection of world points and its Jacobians, the textbook way (no autograd).
 
@@ -3501,8 +3563,10 @@ class Optimiser:
     def polish(self) -> dict:
         """Beyond the paper: a classical sparse bundle adjustment run to convergence (:meth:`lm_ba`) over the frames
         that pass the registration checks (with cfg.polish_max_sampson_px > 0: every frame within that median
-        epipolar error and connected to the main part), from the poses post optimisation left; then the field alone
-        is refit (:meth:`refit_stage`) so that renders follow the polished poses.  -> the log entry."""
+        epipolar error and connected to the main part), from the poses post optimisation left; with
+        cfg.polish_restart also from a second start (:meth:`averaged_start`), the one whose tracks' cost is lower
+        kept; then the field alone is refit (:meth:`refit_stage`) so that renders follow the polished poses.
+        -> the log entry."""
         if self.cfg.polish_max_sampson_px > 0:
             edges = self.edges + self.test_edges
             recs = connected_check(frame_quality(self.poses().detach(), self.Ks, self.sparse_pairs(), edges,
@@ -3511,10 +3575,72 @@ class Optimiser:
         else:
             recs = self.quality()
         frames = [r["frame"] for r in recs if r["registered"] and r["frame"] in self.active]
+        P0 = self.poses().detach().clone()
         entry = self.lm_ba(frames, "polish")
+        if self.cfg.polish_restart and len(frames) >= 3 and self.uses_correspondences:
+            entry["restart"] = self.restart_polish(frames, P0, entry)
         if self.cfg.polish_field_iters > 0:
             self.run_stage(self.refit_stage())
         return entry
+
+    def averaged_start(self, frames: list, P: torch.Tensor) -> torch.Tensor:
+        """The final BA's second start: the rotations that best agree with every edge's own two-view rotation
+        between ``frames`` (:func:`rotation_averaging` from P's, one vote per edge; weighted by their matches, lego
+        at 128 px stayed in the old basin), the centres P's.  An incremental chain keeps what one start chose (lego
+        at 128 px: frame 14 began 11 deg off, the frames after it inherited it, and the final BA settled in the
+        minimum nearest to them, 1.7 deg off, where from the true poses it reaches a lower cost at 0.6 deg).
+        [N,4,4]"""
+        fs = set(frames)
+        rel = {}
+        for a, b in self.edges:
+            if a in fs and b in fs:
+                R = self.relative_rotation(a, b)
+                if R is not None:
+                    rel[(a, b)] = (R.double().cpu(), 1.0)  # one vote each
+        fixed = self.gauge_frame if self.gauge_frame in fs else frames[0]
+        R = rotation_averaging({k: P[k, :3, :3] for k in frames}, rel, fixed, self.cfg.polish_restart_deg)
+        out = P.clone()
+        for k in frames:
+            out[k, :3, :3] = R[k].to(out)
+        return out
+
+    def restart_polish(self, frames: list, P0: torch.Tensor, first: dict) -> dict:
+        """The final BA again from :meth:`averaged_start` (of the poses before it, ``P0``); the two solutions are
+        compared by :func:`track_cost` on the same observations with the same thresholds as the BA's (inliers within
+        cfg.polish_inlier_sigma, Huber at cfg.polish_huber_sigma times the tracks' noise under the first), and the
+        lower kept.  -> what was compared (the log entry's
+        ``restart``)."""
+        cfg, T, Ks = self.cfg, self.edge_tracks(), self.Ks.cpu()
+        P1 = self.poses().detach().clone()
+        sigma = track_noise_px(T, P1, Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
+        delta = max(cfg.polish_huber_sigma * sigma, 0.1)
+        max_px = min(max(cfg.polish_inlier_sigma * sigma, 0.5), cfg.track_max_px)  # as lm_ba's inliers
+        start = self.averaged_start(frames, P0.double().cpu())
+        turned = rotation_error_deg(start[frames, :3, :3].numpy(), P0[frames, :3, :3].double().cpu().numpy())
+        for k in frames:
+            self.poses.set(k, start[k].float())
+        second = self.lm_ba(frames, "polish_restart")
+        P2 = self.poses().detach().clone()
+        c1, use1 = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
+        c2, use2 = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
+        both = use1 & use2  # the same observations for both
+        c1, _ = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg, both)
+        c2, _ = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg, both)
+        keep = c2 < c1
+        if not keep:
+            for k in frames:
+                self.poses.set(k, P1[k])
+            self.update_tracks(self.active)
+        elif "rotation_sd_deg" in first:  # report.json's uncertainty: of the poses kept
+            fixed = self.gauge_frame if self.gauge_frame in frames else frames[0]
+            sd = pose_uncertainty(T, P2.cpu(), Ks, sorted(frames), fixed, cfg)
+            first["rotation_sd_deg"] = [[k, v["rot_sd_deg"], v.get("rel_rot_sd_deg")] for k, v in sd.items()]
+            first["centre_sd"] = [[k, v["rel_centre_sd"]] for k, v in sd.items() if "rel_centre_sd" in v]
+        moved = rotation_error_deg(P2[frames, :3, :3].double().cpu().numpy(), P1[frames, :3, :3].double().cpu().numpy())
+        return {"start_turn_deg_max": round(float(turned.max()), 3), "cost": [round(c1, 3), round(c2, 3)],
+                "obs": int(both.sum()), "delta_px": round(delta, 4), "kept": "restart" if keep else "first",
+                "apart_deg_max": round(float(moved.max()), 3), "apart_deg_mean": round(float(moved.mean()), 3),
+                "seconds": second.get("seconds", 0.0)}
 
     def lm_ba(self, frames: list, name: str, iters: int | None = None, rounds: int | None = None) -> dict:
         """The tracks re-triangulated from ``frames`` and their poses and points solved by :func:`bundle_adjust`

@@ -14,6 +14,8 @@ from ctnerf_lite.ctnerf import (
     pose_errors,
     project,
     relative_rotation_errors_deg,
+    rotation_averaging,
+    rotation_error_deg,
     se3_exp,
     skew,
     so3_exp,
@@ -225,3 +227,45 @@ def test_align_sim3_rejects_degenerate_input():
     est[:, :3, 3] = 0
     with pytest.raises(ValueError, match="coincide"):
         align_sim3(est, gt)
+
+
+def _rotations(n: int, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    return [so3_exp(torch.randn(3, generator=g, dtype=torch.float64)) for _ in range(n)], g
+
+
+@pytest.mark.parametrize("n", [3, 12])
+def test_rotation_averaging_recovers_exact_rotations_from_a_start_far_off(n):
+    """Exact relative rotations on a chain plus skip edges: from every frame turned ~10 deg, the averaged rotations
+    are the true ones (frame 0 held) to numerical precision."""
+    R, g = _rotations(n, n)
+    rel = {(a, b): (R[a].T @ R[b], 1.0) for a in range(n) for b in (a + 1, a + 2) if b < n}
+    start = {k: R[k] @ so3_exp(0.17 * torch.randn(3, generator=g, dtype=torch.float64)) if k else R[k]
+             for k in range(n)}
+    out = rotation_averaging(start, rel, fixed=0, scale_deg=2.0, iters=50)
+    err = rotation_error_deg(torch.stack([out[k] for k in range(n)]).numpy(), torch.stack(R).numpy())
+    assert err.max() < 1e-6, err
+
+
+def test_rotation_averaging_outvotes_a_wrong_edge_a_chain_would_keep():
+    """12 frames, consecutive and skip edges with 0.2 deg of noise, and one consecutive edge 15 deg wrong (a start
+    an incremental chain once trusted: chaining the consecutive edges carries it to every later frame).  From that
+    chain, the averaged rotations are those of the same edges without the wrong one to 0.25 deg (measured 0.15: at 15
+    deg Cauchy's weight is 1/57, which still leans a little), and that edge is left 15 deg off."""
+    n = 12
+    R, g = _rotations(n, 7)
+    noise = lambda deg: so3_exp(np.radians(deg) * torch.randn(3, generator=g, dtype=torch.float64))  # noqa: E731
+    clean = {(a, b): (R[a].T @ R[b] @ noise(0.2), 1.0) for a in range(n) for b in (a + 1, a + 2) if b < n}
+    rel = dict(clean)
+    rel[(5, 6)] = (clean[(5, 6)][0] @ so3_exp(torch.tensor([0.0, np.radians(15), 0.0], dtype=torch.float64)), 1.0)
+    del clean[(5, 6)]
+    chain = [R[0]]
+    for a in range(n - 1):
+        chain.append(chain[-1] @ rel[(a, a + 1)][0])
+    stack = lambda d: torch.stack([d[k] for k in range(n)]).numpy()  # noqa: E731
+    err_chain = rotation_error_deg(torch.stack(chain).numpy(), torch.stack(R).numpy())
+    out = rotation_averaging(dict(enumerate(chain)), rel, fixed=0, scale_deg=2.0)
+    ref = rotation_averaging(dict(enumerate(R)), clean, fixed=0, scale_deg=2.0)
+    assert err_chain[6:].min() > 14, err_chain
+    assert rotation_error_deg(stack(out), stack(ref)).max() < 0.25, rotation_error_deg(stack(out), stack(ref))
+    assert rotation_error_deg((out[5].T @ out[6]).numpy(), rel[(5, 6)][0].numpy()) > 14

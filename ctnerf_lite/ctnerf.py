@@ -3577,7 +3577,7 @@ class Optimiser:
         frames = [r["frame"] for r in recs if r["registered"] and r["frame"] in self.active]
         P0 = self.poses().detach().clone()
         entry = self.lm_ba(frames, "polish")
-        if self.cfg.polish_restart and len(frames) >= 3 and self.uses_correspondences:
+        if self.cfg.polish_restart and self.cfg.polish_iters > 0 and len(frames) >= 3 and self.uses_correspondences:
             entry["restart"] = self.restart_polish(frames, P0, entry)
         if self.cfg.polish_field_iters > 0:
             self.run_stage(self.refit_stage())

@@ -62,7 +62,7 @@ def test_smoke_recovers_12_frames(orbit96):
     assert stages[:2] == ["keyframes", "init"], stages[:3]  # the choice first: its 12° steps all keyframes
     assert res.keyframes is None and res.log[0]["keyframes"] == res.train
     assert {"track", "window", "global", "post", "polish", "refit", "track_test"} <= set(stages)
-    assert stages.index("post") < stages.index("polish") == stages.index("refit") - 1  # then the held-out pose:
+    assert stages.index("post") < stages.index("polish") < stages.index("polish_restart") == stages.index("refit") - 1
     assert res.log[-1]["frame"] == 7 and res.log[-1]["stage"] in ("track_test", "test_time")
     polish = res.log[stages.index("polish")]
     assert polish["frames"] == 11 and polish["cost"][1] < polish["cost"][0] and polish["moved_deg_max"] > 0
@@ -105,6 +105,37 @@ def test_depth_diagnostic_of_the_points(orbit96, fitted10):
             o.points[T.track[mine]] = backproject(T.uv[mine], zz, P[k].expand(n, 4, 4), o.Ks[k].expand(n, 3, 3))
         d = o.depth_diagnostic(k)
         assert 0 <= d["depth_err_matched"] < 1 and d["depth_err_points"] == pytest.approx(want, abs=0.01), (scale, d)
+
+
+def test_polish_restart_keeps_the_lower_cost_and_leaves_a_turned_basin(orbit96, fitted10):
+    """cfg.polish_restart: a first solution with frames 5-9 turned 6 deg (as a wrong start and the frames chained
+    after it leave them) is not kept: the second start, from the rotations that average every edge's own two-view
+    rotation, ends below its tracks' cost and near the truth.  From a good first solution the second start finds the
+    same minimum (whichever is kept, the poses stay)."""
+    from ctnerf_lite.ctnerf import pose_errors, rotation_error_deg
+
+    _, _, _, c2w = orbit96
+    o = fitted10.fork(polish_iters=100, polish_field_iters=0)
+    frames = sorted(o.active)
+    o.lm_ba(frames, "polish")
+    good = o.poses().detach().clone()
+    bad = good.clone()
+    turn = torch.as_tensor(cv2_rodrigues([0, np.radians(6.0), 0]), dtype=bad.dtype)
+    for k in range(5, 10):
+        bad[k, :3, :3] = bad[k, :3, :3] @ turn
+    err = lambda P: pose_errors(P[frames].double().numpy(), c2w[frames])["rot_deg"]  # noqa: E731
+    for k in frames:
+        o.poses.set(k, bad[k])
+    info = o.restart_polish(frames, bad, {})
+    after = o.poses().detach()
+    assert info["kept"] == "restart" and info["cost"][1] < info["cost"][0], info  # 2240 -> 373
+    assert err(bad).max() > 3 and err(after).max() < 0.5, (err(bad), err(after))  # 6.02 -> 0.20 (the good: 0.20)
+    for k in frames:
+        o.poses.set(k, good[k])
+    info = o.restart_polish(frames, bad, {})
+    R = lambda P: P[frames, :3, :3].double().numpy()  # noqa: E731
+    moved = rotation_error_deg(R(o.poses().detach()), R(good))
+    assert moved.max() < 0.05, (info, moved)
 
 
 def test_polish_rounds_reach_a_fixed_point(orbit96, fitted10):

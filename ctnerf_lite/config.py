@@ -176,6 +176,9 @@ class Config:
     (``Optimiser.averaged_start``) and keep the solution whose tracks' cost is lower."""
     polish_restart_deg: float = 2.0
     """The Cauchy scale (deg) of that rotation averaging: edges off by much more count for little."""
+    polish_restart_gain: float = 0.001
+    """... and keep the second solution only when its cost is lower by more than this share (near-equal minima: the
+    first stays)."""
     polish_field_iters: int = 100
     """Field-only iterations after that polish (poses frozen), so that renders follow the polished poses."""
     match_upsample_below: int = 480
@@ -396,7 +399,8 @@ RANGES = {
     "scale_min_tracks": (0, 1 << 30), "scale_max_ratio": (0, INF),
     "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_still_deg": (0, INF),
     "polish_still_steps": (1, 1 << 20), "polish_max_sampson_px": (0, INF),
-    "polish_huber_sigma": (1e-3, INF), "polish_restart_deg": (1e-3, 180), "polish_inlier_sigma": (1e-3, INF),
+    "polish_huber_sigma": (1e-3, INF), "polish_restart_deg": (1e-3, 180), "polish_restart_gain": (0, 1),
+    "polish_inlier_sigma": (1e-3, INF),
     "reregister_min_inliers": (4, 1 << 30), "reregister_passes": (1, 1 << 10),
     "reregister_iters": (1, 1 << 20), "reregister_rounds": (1, 1 << 10),
     "track_min_angle_deg": (0, 90), "match_upsample_below": (0, 1 << 16), "match_max_width": (0, 1 << 16),

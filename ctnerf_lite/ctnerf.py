@@ -3608,7 +3608,9 @@ class Optimiser:
         """The final BA again from :meth:`averaged_start` (of the poses before it, ``P0``); the two solutions are
         compared by :func:`track_cost` on the same observations with the same thresholds as the BA's (inliers within
         cfg.polish_inlier_sigma, Huber at cfg.polish_huber_sigma times the tracks' noise under the first), and the
-        lower kept.  -> what was compared (the log entry's
+        second kept only when lower by more than cfg.polish_restart_gain (on the development suite every case's two
+        costs lay within 0.06 % or the second was higher; between near-equal minima 1 deg apart, synth_dark's, the
+        lower by 0.006 % was the worse).  -> what was compared (the log entry's
         ``restart``)."""
         cfg, T, Ks = self.cfg, self.edge_tracks(), self.Ks.cpu()
         P1 = self.poses().detach().clone()
@@ -3626,7 +3628,7 @@ class Optimiser:
         both = use1 & use2  # the same observations for both
         c1, _ = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg, both)
         c2, _ = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg, both)
-        keep = c2 < c1
+        keep = c2 < c1 * (1.0 - cfg.polish_restart_gain)  # near-equal minima: the chain's own stays
         if not keep:
             for k in frames:
                 self.poses.set(k, P1[k])

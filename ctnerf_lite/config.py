@@ -172,8 +172,8 @@ class Config:
     """Also run that sparse BA after every frame's global BA (as incremental SfM does), before the field adapts
     (measured: lego 1.69 -> 2.79 deg, fern 0.49 -> 0.51 deg against the final one alone; off)."""
     polish_restart: bool = True
-    """Run the final BA a second time from the rotations that robustly average every edge's own two-view rotation
-    (``Optimiser.averaged_start``) and keep the solution whose tracks' cost is lower."""
+    """Beyond the paper: run the final BA a second time, from the rotations that robustly average every edge's own
+    two-view rotation (``Optimiser.restart_polish``), and keep that solution where its tracks' cost is lower."""
     polish_restart_deg: float = 2.0
     """The Cauchy scale (deg) of that rotation averaging: edges off by much more count for little."""
     polish_restart_gain: float = 0.001

@@ -3564,8 +3564,8 @@ class Optimiser:
         """Beyond the paper: a classical sparse bundle adjustment run to convergence (:meth:`lm_ba`) over the frames
         that pass the registration checks (with cfg.polish_max_sampson_px > 0: every frame within that median
         epipolar error and connected to the main part), from the poses post optimisation left; with
-        cfg.polish_restart also from a second start (:meth:`averaged_start`), the one whose tracks' cost is lower
-        kept; then the field alone is refit (:meth:`refit_stage`) so that renders follow the polished poses.
+        cfg.polish_restart also from a second start (:meth:`restart_polish`), kept where its tracks' cost is clearly
+        lower; then the field alone is refit (:meth:`refit_stage`) so that renders follow the polished poses.
         -> the log entry."""
         if self.cfg.polish_max_sampson_px > 0:
             edges = self.edges + self.test_edges
@@ -3610,8 +3610,7 @@ class Optimiser:
         cfg.polish_inlier_sigma, Huber at cfg.polish_huber_sigma times the tracks' noise under the first), and the
         second kept only when lower by more than cfg.polish_restart_gain (on the development suite every case's two
         costs lay within 0.06 % or the second was higher; between near-equal minima 1 deg apart, synth_dark's, the
-        lower by 0.006 % was the worse).  -> what was compared (the log entry's
-        ``restart``)."""
+        lower by 0.006 % was the worse).  -> what was compared (the log entry's ``restart``)."""
         cfg, T, Ks = self.cfg, self.edge_tracks(), self.Ks.cpu()
         P1 = self.poses().detach().clone()
         sigma = track_noise_px(T, P1, Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
@@ -3623,9 +3622,9 @@ class Optimiser:
             self.poses.set(k, start[k].float())
         second = self.lm_ba(frames, "polish_restart")
         P2 = self.poses().detach().clone()
-        c1, use1 = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
-        c2, use2 = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
-        both = use1 & use2  # the same observations for both
+        _, use1 = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
+        _, use2 = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
+        both = use1 & use2  # the same observations for both: those of tracks valid under either
         c1, _ = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg, both)
         c2, _ = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg, both)
         keep = c2 < c1 * (1.0 - cfg.polish_restart_gain)  # near-equal minima: the chain's own stays

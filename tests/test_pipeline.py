@@ -229,8 +229,10 @@ def test_register_and_polish_runs_again_only_while_frames_fail(fitted10):
     n0 = len(o.log)
     entries = o.register_and_polish()
     assert [e["placed"] for e in entries] == [[9]] and entries[0]["kept"], entries
-    assert stages(o, n0) == ["lm", "reregister", "polish"] and all(r["registered"] for r in o.quality())
-    for passes, expected in ((2, ["reregister", "polish", "reregister"]), (1, ["reregister", "polish"])):
+    assert stages(o, n0) == ["lm", "reregister", "polish", "polish_restart"] and \
+        all(r["registered"] for r in o.quality())
+    for passes, expected in ((2, ["reregister", "polish", "polish_restart", "reregister"]),
+                             (1, ["reregister", "polish", "polish_restart"])):
         o = damaged(reregister_min_inliers=10**6, reregister_passes=passes)
         n0 = len(o.log)
         entries = o.register_and_polish()

@@ -3624,7 +3624,7 @@ class Optimiser:
         P2 = self.poses().detach().clone()
         _, use1 = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
         _, use2 = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
-        both = use1 & use2  # the same observations for both: those of tracks valid under either
+        both = use1 & use2  # the same observations for both: those of tracks valid under both pose sets
         c1, _ = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg, both)
         c2, _ = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg, both)
         keep = c2 < c1 * (1.0 - cfg.polish_restart_gain)  # near-equal minima: the chain's own stays

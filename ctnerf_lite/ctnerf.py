@@ -1189,18 +1189,22 @@ def track_noise_px(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, 
 
 
 def track_cost(tracks: Tracks, c2w: torch.Tensor, Ks: torch.Tensor, frames, delta: float, max_px: float = 3.0,
-               min_angle_deg: float = 1.0, obs: torch.Tensor | None = None):
+               min_angle_deg: float = 1.0, obs: torch.Tensor | None = None, points=None):
     """How well poses explain the tracks, comparably between two pose sets: every track triangulated from
     ``frames`` (:func:`triangulate_tracks`), then the Huber cost (``delta`` px) of the reprojection errors of its
     observations in ``frames`` (``obs`` [O] bool: only those; None: every one of a valid track).  The scale does
-    not enter.  -> (cost, the observations of valid tracks [O] bool)."""
-    X, valid, _ = triangulate_tracks(tracks, c2w, Ks, frames, max_px, min_angle_deg, return_inliers=True)
+    not enter.  ``points``: the (X [n,3], valid [n]) an earlier call returned for the same poses, so that other
+    observations are scored without triangulating again.  -> (cost, the observations of valid tracks [O] bool,
+    (X, valid))."""
+    if points is None:
+        points = triangulate_tracks(tracks, c2w, Ks, frames, max_px, min_angle_deg)
+    X, valid = points
     use = valid[tracks.track] & torch.isin(tracks.frame, torch.as_tensor(list(frames), dtype=torch.long))
     use = use if obs is None else use & obs
     f = tracks.frame[use]
     uv, z = project(X.double()[tracks.track[use]], c2w.detach().double()[f], Ks.double()[f])
     r = torch.where(z > 1e-6, (uv - tracks.uv[use].double()).norm(dim=-1), torch.full_like(z, 1e3))
-    return float(huber(r, delta).sum()), use
+    return float(huber(r, delta).sum()), use, points
 
 
 def rotation_averaging(R0: dict, rel: dict, fixed: int, scale_deg: float = 2.0, iters: int = 30) -> dict:
@@ -3622,11 +3626,11 @@ class Optimiser:
             self.poses.set(k, start[k].float())
         second = self.lm_ba(frames, "polish_restart")
         P2 = self.poses().detach().clone()
-        _, use1 = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
-        _, use2 = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
+        _, use1, pts1 = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
+        _, use2, pts2 = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
         both = use1 & use2  # the same observations for both: those of tracks valid under both pose sets
-        c1, _ = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg, both)
-        c2, _ = track_cost(T, P2.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg, both)
+        c1 = track_cost(T, P1.cpu(), Ks, frames, delta, obs=both, points=pts1)[0]
+        c2 = track_cost(T, P2.cpu(), Ks, frames, delta, obs=both, points=pts2)[0]
         keep = c2 < c1 * (1.0 - cfg.polish_restart_gain)  # near-equal minima: the chain's own stays
         if not keep:
             for k in frames:

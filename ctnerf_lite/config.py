@@ -165,10 +165,10 @@ class Config:
     polish_huber_sigma: float = 3.0
     """Huber threshold of that final BA in units of the tracks' noise (their median reprojection error, px; at
     least 0.1 px)."""
-    polish_inlier_sigma: float = 5.0
+    polish_inlier_sigma: float = 10.0
     """Observations enter the final BA when they reproject within this many times the tracks' noise (at least
-    0.5 px, at most track_max_px); 5 since 2026-12-24 (10 before: development suite mean 0.23 -> 0.18 deg, worst
-    0.79 -> 0.60 deg)."""
+    0.5 px, at most track_max_px).  5 was better on the development suite and worse on the held-out real scenes
+    (README, the polish_inlier_sigma row)."""
     polish_each_frame: bool = False
     """Also run that sparse BA after every frame's global BA (as incremental SfM does), before the field adapts
     (measured: lego 1.69 -> 2.79 deg, fern 0.49 -> 0.51 deg against the final one alone; off)."""

@@ -93,7 +93,8 @@ CASES = [
     Case("synth_video", "room orbit as a video, 0.5 deg steps (48 frames)", frames=48, arc_deg=24.0, seed=14),
     Case("synth_walk", "walking ahead past the objects: forward motion", trajectory="walk", seed=15),
     # Added 2026-12-22 after a probe, failing (wrong, passed: 174 deg, exit 0; COLMAP 168 deg): a walk's slow start
-    # toward a wall, whose pairs a homography explains as well as an essential matrix does (README, *Probes*).
+    # toward a wall, whose pairs a homography explains as well as an essential matrix does
+    # (benchmarks/RESULTS.md, *Probes*).
     Case("synth_walk_start", "a walk's slow start, a wall ahead (40 of 300 frames)", trajectory="walk", frames=300,
          seed=32, run_args=["--max-frames", "40"]),
 ]

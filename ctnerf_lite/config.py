@@ -175,6 +175,10 @@ class Config:
     polish_restart: bool = True
     """Beyond the paper: run the final BA a second time, from the rotations that robustly average every edge's own
     two-view rotation (``Optimiser.restart_polish``), and keep that solution where its tracks' cost is lower."""
+    polish_restart_centres: bool = True
+    """That second start's centres solved first with its rotations held (one round of the final BA over the centres
+    and points: rotation averaging, then the positions, then everything, as global SfM orders it); False: it keeps
+    the centres of the poses before it, which fit other rotations."""
     polish_restart_deg: float = 2.0
     """The Cauchy scale (deg) of that rotation averaging: edges off by much more count for little."""
     polish_restart_gain: float = 0.001

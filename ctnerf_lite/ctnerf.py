@@ -1330,7 +1330,8 @@ def _reduced_camera_system(H_pp, H_xx, H_px, lam: float, c, t, blocks: list, nF:
 
 
 def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch.Tensor, Ks: torch.Tensor,
-                  fixed: int, iters: int = 100, delta: float = 1.0, still_deg: float = 0.0, still_steps: int = 3):
+                  fixed: int, iters: int = 100, delta: float = 1.0, still_deg: float = 0.0, still_steps: int = 3,
+                  hold_rotations: bool = False):
     """Classical sparse bundle adjustment, run to convergence: Levenberg-Marquardt on the Huber cost of the
     reprojection errors of observations ``obs`` [O] bool (of ``tracks``), over the poses of the frames they see
     (but ``fixed``, the gauge) and their tracks' points X [n,3], with the points eliminated by the Schur complement
@@ -1342,6 +1343,8 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
     or (``still_deg`` > 0) after ``still_steps`` accepted steps in a row, each taken at the first damping tried,
     that moved no pose by more than ``still_deg`` degrees (its turn, or its centre's shift over the points'
     median depth): the Huber cost keeps gaining a little long after the poses stopped moving.
+    ``hold_rotations``: only the centres and the points move (the reduced system's translation rows alone: with
+    the rotations given, the same Schur complement restricted to them).
     float64 throughout.  c2w [N,4,4], Ks [N,3,3] -> (c2w [N,4,4] with the observing frames moved, X [n,3], info).
     """
     t0 = time.perf_counter()
@@ -1374,7 +1377,12 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
         for tried in range(12):  # damping: raise lambda until a step lowers the cost
             S, Hxi, Y = _reduced_camera_system(H_pp, H_xx, H_px, lam, c, t, blocks, nF)
             b = g_p - torch.zeros(nF, 6, dtype=X.dtype).index_add_(0, c[var], (Y @ g_x[t][..., None])[var, :, 0])
-            dp = -torch.linalg.solve(S, b.reshape(-1)).view(nF, 6)
+            if hold_rotations:  # the translation rows (rho of each pose's xi) alone
+                dp = torch.zeros(nF, 6, dtype=X.dtype)
+                keep = (torch.arange(nF)[:, None] * 6 + torch.arange(3)).reshape(-1)
+                dp[:, :3] = -torch.linalg.solve(S[keep][:, keep], b.reshape(-1)[keep]).view(nF, 3)
+            else:
+                dp = -torch.linalg.solve(S, b.reshape(-1)).view(nF, 6)
             Bdp = torch.zeros(len(X), 3, dtype=X.dtype).index_add_(
                 0, t[var], (H_px[var].transpose(1, 2) @ dp[c[var]][..., None])[..., 0])
             dx = -(Hxi @ (g_x + Bdp)[..., None])[..., 0]
@@ -3609,7 +3617,12 @@ class Optimiser:
         return out
 
     def restart_polish(self, frames: list, P0: torch.Tensor, first: dict) -> dict:
-        """The final BA again from :meth:`averaged_start` (of the poses before it, ``P0``); the two solutions are
+        """The final BA again from :meth:`averaged_start` (of the poses before it, ``P0``), with
+        cfg.polish_restart_centres its centres first solved under the averaged rotations (held): rotations that
+        turned by degrees do not fit
+        the old centres, and from that mismatch the BA settles elsewhere (lego at 128 px: 2.83 deg from the averaged
+        start as it is, 1.23 deg and a 1.7 % lower cost with the centres solved first; the first solution 1.88 deg).
+        The two solutions are
         compared by :func:`track_cost` on the same observations with the same thresholds as the BA's (inliers within
         cfg.polish_inlier_sigma, Huber at cfg.polish_huber_sigma times the tracks' noise under the first), and the
         second kept only when lower by more than cfg.polish_restart_gain (on the development suite every case's two
@@ -3624,6 +3637,8 @@ class Optimiser:
         turned = rotation_error_deg(start[frames, :3, :3].numpy(), P0[frames, :3, :3].double().cpu().numpy())
         for k in frames:
             self.poses.set(k, start[k].float())
+        centres = self.lm_ba(frames, "polish_restart_centres", hold_rotations=True) if cfg.polish_restart_centres \
+            else {}
         second = self.lm_ba(frames, "polish_restart")
         P2 = self.poses().detach().clone()
         _, use1, pts1 = track_cost(T, P1.cpu(), Ks, frames, delta, max_px, cfg.track_min_angle_deg)
@@ -3645,16 +3660,17 @@ class Optimiser:
         return {"start_turn_deg_max": round(float(turned.max()), 3), "cost": [round(c1, 3), round(c2, 3)],
                 "obs": int(both.sum()), "delta_px": round(delta, 4), "kept": "restart" if keep else "first",
                 "apart_deg_max": round(float(moved.max()), 3), "apart_deg_mean": round(float(moved.mean()), 3),
-                "seconds": second.get("seconds", 0.0)}
+                "seconds": round(second.get("seconds", 0.0) + centres.get("seconds", 0.0), 2)}
 
-    def lm_ba(self, frames: list, name: str, iters: int | None = None, rounds: int | None = None) -> dict:
+    def lm_ba(self, frames: list, name: str, iters: int | None = None, rounds: int | None = None,
+              hold_rotations: bool = False) -> dict:
         """The tracks re-triangulated from ``frames`` and their poses and points solved by :func:`bundle_adjust`
         (Levenberg-Marquardt, ``iters`` or cfg.polish_iters), with the inlier and Huber thresholds in units of the
         tracks' noise (:func:`track_noise_px`); the gauge frame stays.  The points restart from the new poses.
         Repeated, each round from the last one's poses (new noise, points and inliers), up to ``rounds`` or
-        cfg.polish_rounds times or until no pose turns by more than cfg.polish_tol_deg.  -> the log entry (stage
-        ``name``): the first round's cost and median residual before, the last round's after, and how far each
-        round turned the poses."""
+        cfg.polish_rounds times or until no pose turns by more than cfg.polish_tol_deg (``hold_rotations``: the
+        centres and points alone, so one round).  -> the log entry (stage ``name``): the first round's cost and
+        median residual before, the last round's after, and how far each round turned the poses."""
         cfg, P0, n_rounds = self.cfg, self.poses().detach(), rounds or self.cfg.polish_rounds
         T = self.edge_tracks()
         entry = {"frame": self.N - 1 if name == "polish" else max(frames), "stage": name, "iterations": 0,
@@ -3669,7 +3685,7 @@ class Optimiser:
                                                    return_inliers=True)
                 c2w, _, info = bundle_adjust(T, valid[T.track] & inl, X, P, self.Ks, fixed, iters or cfg.polish_iters,
                                              max(cfg.polish_huber_sigma * sigma, 0.1), cfg.polish_still_deg,
-                                             cfg.polish_still_steps)
+                                             cfg.polish_still_steps, hold_rotations)
                 turn = rotation_error_deg(c2w[frames, :3, :3].numpy(), P[frames, :3, :3].double().numpy())
                 done.append({**info, "sigma_px": round(sigma, 4), "turn": float(turn.max())})
                 P = c2w.float()

@@ -70,7 +70,8 @@ def test_stage_flags_and_methods(data, tmp_path, capsys):
     # no correspondence term at all: no final bundle adjustment either (nor the re-registration before it, nor
     # its field refit), and every frame chained (no keyframes chosen)
     assert "reregister" in _stages(base)
-    assert _stages(log) == _stages(base) - {"reregister", "polish", "polish_restart", "refit", "keyframes"}
+    final = {"reregister", "polish", "polish_restart_centres", "polish_restart", "refit", "keyframes"}
+    assert _stages(log) == _stages(base) - final
     assert all(e["reproj"] == 0 for e in _losses(log))
     _, log, tj = _run(tmp_path, capsys, data, "barf", "--method", "barf")
     assert _stages(log) == {"barf"} and tj["ctnerf"]["method"] == "barf"

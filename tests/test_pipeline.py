@@ -62,7 +62,8 @@ def test_smoke_recovers_12_frames(orbit96):
     assert stages[:2] == ["keyframes", "init"], stages[:3]  # the choice first: its 12° steps all keyframes
     assert res.keyframes is None and res.log[0]["keyframes"] == res.train
     assert {"track", "window", "global", "post", "polish", "refit", "track_test"} <= set(stages)
-    assert stages.index("post") < stages.index("polish") < stages.index("polish_restart") == stages.index("refit") - 1
+    assert stages.index("post") < stages.index("polish") < stages.index("polish_restart_centres") \
+        == stages.index("polish_restart") - 1 == stages.index("refit") - 2
     assert res.log[-1]["frame"] == 7 and res.log[-1]["stage"] in ("track_test", "test_time")
     polish = res.log[stages.index("polish")]
     assert polish["frames"] == 11 and polish["cost"][1] < polish["cost"][0] and polish["moved_deg_max"] > 0
@@ -229,10 +230,10 @@ def test_register_and_polish_runs_again_only_while_frames_fail(fitted10):
     n0 = len(o.log)
     entries = o.register_and_polish()
     assert [e["placed"] for e in entries] == [[9]] and entries[0]["kept"], entries
-    assert stages(o, n0) == ["lm", "reregister", "polish", "polish_restart"] and \
+    assert stages(o, n0) == ["lm", "reregister", "polish", "polish_restart_centres", "polish_restart"] and \
         all(r["registered"] for r in o.quality())
-    for passes, expected in ((2, ["reregister", "polish", "polish_restart", "reregister"]),
-                             (1, ["reregister", "polish", "polish_restart"])):
+    for passes, expected in ((2, ["reregister", "polish", "polish_restart_centres", "polish_restart", "reregister"]),
+                             (1, ["reregister", "polish", "polish_restart_centres", "polish_restart"])):
         o = damaged(reregister_min_inliers=10**6, reregister_passes=passes)
         n0 = len(o.log)
         entries = o.register_and_polish()

@@ -749,6 +749,31 @@ def test_twoview_check_fails_poses_that_fit_near_pairs_and_miss_far_ones(case):
     assert [r["frame"] for r in judge(0.0) if r["registered"]] == frames
 
 
+def test_bundle_adjust_with_rotations_held_solves_the_centres_alone():
+    """hold_rotations: the translation rows of the reduced system alone.  With the true rotations given and the
+    centres and points off, it recovers the centres and points exactly (up to the free scale) and leaves every
+    rotation bit for bit; with rotations turned, they still stay as given while the centres and points move."""
+    from ctnerf_lite.ctnerf import Tracks, bundle_adjust, rotation_error_deg
+
+    K, X, c2w, f, t, uv = _scene(n_cams=5, n_pts=300, seed=3)
+    rng = np.random.default_rng(7)
+    T, obs = Tracks(f, uv.float(), t, len(X)), torch.ones(len(f), dtype=torch.bool)
+    start = c2w.clone()
+    start[1:, :3, 3] += torch.tensor(rng.normal(0, 0.05, (4, 3)))  # centres ~5 cm off, rotations exact
+    pts = X + torch.tensor(rng.normal(0, 0.05, X.shape))
+    out, Xo, info = bundle_adjust(T, obs, pts, start, K.expand(5, 3, 3), fixed=0, hold_rotations=True)
+    P, gt = out.numpy(), c2w.numpy()
+    s = (P[1:, :3, 3] * gt[1:, :3, 3]).sum() / (P[1:, :3, 3] ** 2).sum()  # the free scale, about frame 0
+    assert torch.equal(out[:, :3, :3], start[:, :3, :3].double())  # rotations exactly as given
+    assert info["median_px"][0] > 1 and info["median_px"][1] < 1e-4, info  # measured 2.0 px -> 0.0 px
+    assert np.abs(s * P[:, :3, 3] - gt[:, :3, 3]).max() < 1e-6 and (s * Xo - X).norm(dim=-1).max() < 1e-5
+    turned = compose_update(c2w, torch.tensor(np.c_[np.zeros((5, 3)), rng.normal(0, 0.02, (5, 3))]))  # 0.8-2.7 deg
+    turned[0] = c2w[0]
+    out2, _, info2 = bundle_adjust(T, obs, pts, turned, K.expand(5, 3, 3), fixed=0, hold_rotations=True)
+    assert torch.equal(out2[:, :3, :3], turned[:, :3, :3].double()) and info2["cost"][1] < info2["cost"][0]
+    assert rotation_error_deg(out2.numpy()[:, :3, :3], gt[:, :3, :3]).max() > 0.5  # nothing turned them back
+
+
 def test_bundle_adjust_stops_once_the_poses_stand_still_at_the_same_minimum():
     """With a Huber threshold far below the noise (an L1-like cost) the relative-gain rule lets the solve run on
     while the poses barely move; the still rule stops it earlier, as near the same minimum as its tolerance says."""

@@ -3619,15 +3619,14 @@ class Optimiser:
     def restart_polish(self, frames: list, P0: torch.Tensor, first: dict) -> dict:
         """The final BA again from :meth:`averaged_start` (of the poses before it, ``P0``), with
         cfg.polish_restart_centres its centres first solved under the averaged rotations (held): rotations that
-        turned by degrees do not fit
-        the old centres, and from that mismatch the BA settles elsewhere (lego at 128 px: 2.83 deg from the averaged
-        start as it is, 1.23 deg and a 1.7 % lower cost with the centres solved first; the first solution 1.88 deg).
-        The two solutions are
-        compared by :func:`track_cost` on the same observations with the same thresholds as the BA's (inliers within
-        cfg.polish_inlier_sigma, Huber at cfg.polish_huber_sigma times the tracks' noise under the first), and the
-        second kept only when lower by more than cfg.polish_restart_gain (on the development suite every case's two
-        costs lay within 0.06 % or the second was higher; between near-equal minima 1 deg apart, synth_dark's, the
-        lower by 0.006 % was the worse).  -> what was compared (the log entry's ``restart``)."""
+        turned by degrees do not fit the old centres, and from that mismatch the BA settles elsewhere (lego at 128
+        px: 2.83 deg from the averaged start as it is, 1.23 deg and a 1.7 % lower cost with the centres solved
+        first; the first solution 1.88 deg).  The two solutions are compared by :func:`track_cost` on the same
+        observations with the same thresholds as the BA's (inliers within cfg.polish_inlier_sigma, Huber at
+        cfg.polish_huber_sigma times the tracks' noise under the first), and the second kept only when lower by more
+        than cfg.polish_restart_gain (between near-equal minima 1 deg apart, synth_dark's, the lower by 0.006 % was
+        the worse; with the centres' round two development cases keep the second, 0.5-0.6 % cheaper, the other 20
+        the first).  -> what was compared (the log entry's ``restart``)."""
         cfg, T, Ks = self.cfg, self.edge_tracks(), self.Ks.cpu()
         P1 = self.poses().detach().clone()
         sigma = track_noise_px(T, P1, Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)

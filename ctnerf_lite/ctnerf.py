@@ -1359,6 +1359,7 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
                         "steps": 0, "cost": [0.0, 0.0], "median_px": [0.0, 0.0], "seconds": 0.0,
                         "stopped": "nothing to solve"}
     blocks = _pose_couplings(t, var)
+    rho = (torch.arange(nF)[:, None] * 6 + torch.arange(3)).reshape(-1)  # the translation rows, for hold_rotations
 
     def residuals(c2w, X):
         uv_hat, z, Jp, Jx = projection_jacobians(X[t], c2w[f], Ks[f])
@@ -1379,8 +1380,7 @@ def bundle_adjust(tracks: Tracks, obs: torch.Tensor, X: torch.Tensor, c2w: torch
             b = g_p - torch.zeros(nF, 6, dtype=X.dtype).index_add_(0, c[var], (Y @ g_x[t][..., None])[var, :, 0])
             if hold_rotations:  # the translation rows (rho of each pose's xi) alone
                 dp = torch.zeros(nF, 6, dtype=X.dtype)
-                keep = (torch.arange(nF)[:, None] * 6 + torch.arange(3)).reshape(-1)
-                dp[:, :3] = -torch.linalg.solve(S[keep][:, keep], b.reshape(-1)[keep]).view(nF, 3)
+                dp[:, :3] = -torch.linalg.solve(S[rho][:, rho], b.reshape(-1)[rho]).view(nF, 3)
             else:
                 dp = -torch.linalg.solve(S, b.reshape(-1)).view(nF, 6)
             Bdp = torch.zeros(len(X), 3, dtype=X.dtype).index_add_(

@@ -1,4 +1,4 @@
-"""Command line: ``ctnerf-lite synth | info | demo | run | eval | table | export``."""
+"""Command line: ``ctnerf-lite synth | frames | info | demo | run | eval | table | export``."""
 from __future__ import annotations
 
 import argparse
@@ -33,6 +33,27 @@ def cmd_synth(a) -> int:
     out = write_synthetic(a.out, a.trajectory, a.frames, a.size, a.seed, a.ss, a.variant, a.arc_deg)
     print(f"wrote {a.frames} frames ({a.size[0]}x{a.size[1]}, {a.trajectory}, {a.variant}) to {out} "
           f"in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_frames(a) -> int:
+    """A video -> an image folder for ``run``: the sharpest frame of every N (frames.json records which)."""
+    import time
+
+    from data_tools.video import BLUR_SHARE, extract_frames
+
+    t0 = time.perf_counter()
+    rec = extract_frames(a.video, a.out, every=a.every, fps=None if a.every else a.fps, sharpest=not a.no_sharpest,
+                         width=a.width, max_frames=a.max_frames, ext=a.ext)
+    rule = f"the sharpest of every {rec['every']}" if rec["sharpest"] else f"one in {rec['every']}"
+    print(f"wrote {len(rec['frames'])} frames ({rule} of {rec['decoded_frames']}, {rec['size'][0]}x{rec['size'][1]}) "
+          f"to {a.out} in {time.perf_counter() - t0:.1f} s")
+    if rec["blurred"]:
+        print(f"ctnerf-lite: warning: blurred, their window had no sharp frame ({len(rec['blurred'])} below "
+              f"{100 * BLUR_SHARE:.0f} % of the median sharpness): {', '.join(rec['blurred'][:8])}"
+              f"{' …' if len(rec['blurred']) > 8 else ''}; they may not register", file=sys.stderr)
+    print(f"next: ctnerf-lite run {a.out} --out runs/NAME --fov-deg F   (F: the camera's horizontal field of view in "
+          f"degrees; a video carries no focal length)")
     return 0
 
 
@@ -542,6 +563,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "on a table, dark background (object-centric), light (lighting change along the path)")
     s.add_argument("--arc-deg", type=float, default=360.0, help="orbit span in degrees (frames are arc/N apart)")
     s.set_defaults(fn=cmd_synth)
+    f = sub.add_parser("frames", help="cut a video into an image folder for run (the sharpest frame of every N)")
+    f.add_argument("video")
+    f.add_argument("out", help="a new or empty folder")
+    f.add_argument("--fps", type=float, default=2.0, help="frames kept per second of video (default 2)")
+    f.add_argument("--every", type=int, default=None, help="keep one frame of every N instead of --fps")
+    f.add_argument("--no-sharpest", action="store_true", help="keep each window's first frame, not its sharpest")
+    f.add_argument("--width", type=int, default=None, help="resize the frames to this width (default: the video's)")
+    f.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    f.add_argument("--ext", choices=["png", "jpg"], default="png")
+    f.set_defaults(fn=cmd_frames)
     i = sub.add_parser("info", help="describe a scene folder")
     i.add_argument("path")
     i.add_argument("--downscale", type=float, default=1)

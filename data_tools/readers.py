@@ -473,6 +473,11 @@ def detect_format(path) -> str:
             return "transforms"
         if path.name.endswith("_par.txt"):
             return "middlebury"
+        from .video import is_video
+
+        if is_video(path):
+            raise SceneError(f"{path}: a video; cut it into frames first (ctnerf-lite frames {path} FOLDER, or "
+                             f"data_tools.video.extract_frames), then run on FOLDER")
         raise SceneError(f"{path}: not a scene folder or a known file")
     if (path / "transforms.json").is_file():
         return "transforms"

@@ -1,0 +1,112 @@
+"""Frames from a video (``data_tools.video``, ``ctnerf-lite frames``): the sharpest frame of each window is the one
+kept, the folder written reads back as a sequence, and every bad input names the file and the problem.
+
+The videos are written here with OpenCV (mp4v, as the FFmpeg backend of opencv-python-headless encodes it); which
+source frames are blurred is known, so the choice is checked exactly, not by eye."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from ctnerf_lite.cli import main
+from data_tools import SceneError, load_scene
+from data_tools.video import extract_frames, sharpness
+
+W, H = 96, 72
+
+
+def _texture(seed: int) -> np.ndarray:
+    """A sharp random-block texture [H, W, 3] uint8 (a different one per seed)."""
+    rng = np.random.default_rng(seed)
+    return cv2.resize(rng.integers(0, 256, (H // 4, W // 4, 3), dtype=np.uint8), (W, H),
+                      interpolation=cv2.INTER_NEAREST)
+
+
+def _video(path, n: int, sharp: set, fps: float = 30.0):
+    """Write n frames; frame i is sharp where i is in ``sharp``, else box-blurred 9x9.  -> the frames written."""
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
+    assert w.isOpened(), "OpenCV cannot write mp4v here"
+    frames = []
+    for i in range(n):
+        f = _texture(i)
+        f = f if i in sharp else cv2.blur(f, (9, 9))
+        w.write(f)
+        frames.append(f)
+    w.release()
+    return frames
+
+
+def test_sharpness_orders_a_frame_above_its_blurred_copies():
+    f = _texture(0)
+    s = [sharpness(f), sharpness(cv2.blur(f, (3, 3))), sharpness(cv2.blur(f, (9, 9)))]
+    assert s[0] > s[1] > s[2] > 0
+
+
+@pytest.mark.parametrize("every", [2, 3, 5])
+def test_the_sharpest_frame_of_each_window_is_kept(tmp_path, every):
+    n = 4 * every + 1  # four full windows and a last one of one frame
+    rng = np.random.default_rng(every)
+    sharp = {k * every + int(rng.integers(every)) for k in range(4)} | {n - 1}  # one sharp frame a window
+    _video(tmp_path / "v.mp4", n, sharp)
+    rec = extract_frames(tmp_path / "v.mp4", tmp_path / "f", every=every)
+    assert [f["source_frame"] for f in rec["frames"]] == sorted(sharp)
+    assert rec["decoded_frames"] == n and rec["every"] == every and rec["blurred"] == []
+    assert json.loads((tmp_path / "f" / "frames.json").read_text())["frames"] == rec["frames"]
+    uniform = extract_frames(tmp_path / "v.mp4", tmp_path / "u", every=every, sharpest=False)
+    assert [f["source_frame"] for f in uniform["frames"]] == list(range(0, n, every))
+    assert all(f["sharpness"] is None for f in uniform["frames"])
+
+
+def test_the_folder_reads_back_in_order_resized_and_capped(tmp_path):
+    frames = _video(tmp_path / "v.mp4", 12, set(range(12)))
+    rec = extract_frames(tmp_path / "v.mp4", tmp_path / "f", every=1, width=48, max_frames=10)
+    assert len(rec["frames"]) == 10 and rec["size"] == [48, 36]
+    scene = load_scene(tmp_path / "f", fov_deg=60.0)
+    assert scene.size == (48, 36) and scene.names == [f"frame_{i:05d}" for i in range(10)]
+    assert scene.K[0, 0] == pytest.approx(24 / np.tan(np.radians(30)))
+    # frame 7 read back is the 7th source frame (mp4v is lossy: compare against the other frames' distances)
+    small = [cv2.resize(f, (48, 36), interpolation=cv2.INTER_AREA)[..., ::-1] / 255.0 for f in frames]
+    d = [np.abs(scene.images[7] - s).mean() for s in small]
+    assert int(np.argmin(d)) == 7
+
+
+def test_fps_sets_the_window_from_the_video_rate(tmp_path):
+    _video(tmp_path / "v.mp4", 30, set(range(30)), fps=30.0)
+    rec = extract_frames(tmp_path / "v.mp4", tmp_path / "f", fps=5.0)
+    assert rec["every"] == 6 and len(rec["frames"]) == 5
+    assert rec["frames"][1]["time_s"] == pytest.approx(rec["frames"][1]["source_frame"] / 30.0)
+
+
+def test_a_window_without_a_sharp_frame_is_reported_blurred(tmp_path):
+    _video(tmp_path / "v.mp4", 12, set(range(12)) - {6, 7, 8})
+    rec = extract_frames(tmp_path / "v.mp4", tmp_path / "f", every=3)
+    assert rec["blurred"] == ["frame_00002.png"]
+
+
+def test_bad_videos_name_the_file_and_the_problem(tmp_path):
+    with pytest.raises(SceneError, match="nowhere.mp4: video file is missing"):
+        extract_frames(tmp_path / "nowhere.mp4", tmp_path / "f")
+    (tmp_path / "text.mp4").write_text("not a video")
+    with pytest.raises(SceneError, match=r"text\.mp4: (cannot be read as a video|no frame could be decoded)"):
+        extract_frames(tmp_path / "text.mp4", tmp_path / "g")
+    _video(tmp_path / "v.mp4", 6, set(range(6)))
+    with pytest.raises(SceneError, match="give 2 frames; a run needs at least 3"):
+        extract_frames(tmp_path / "v.mp4", tmp_path / "h", every=3)
+    extract_frames(tmp_path / "v.mp4", tmp_path / "k", every=1)
+    with pytest.raises(SceneError, match="k: already holds images"):
+        extract_frames(tmp_path / "v.mp4", tmp_path / "k", every=1)
+    assert len(list((tmp_path / "k").glob("*.png"))) == 6  # nothing was overwritten
+    with pytest.raises(SceneError, match="v.mp4: a video; cut it into frames first"):
+        load_scene(tmp_path / "v.mp4")
+
+
+def test_cli_frames_then_run_says_what_to_do(tmp_path, capsys):
+    _video(tmp_path / "v.mp4", 9, {1, 3})
+    assert main(["frames", str(tmp_path / "v.mp4"), str(tmp_path / "f"), "--every", "3"]) == 0
+    out, err = capsys.readouterr()
+    assert "wrote 3 frames (the sharpest of every 3 of 9" in out and "--fov-deg" in out
+    assert "warning: blurred" in err and "frame_00002.png" in err  # the last window had no sharp one
+    assert main(["run", str(tmp_path / "v.mp4"), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "ctnerf-lite frames" in err and not (tmp_path / "r").exists()

@@ -65,6 +65,12 @@ class Case:
     """Synthetic: seed (textures, path); never 0, the scene the project was first tuned on."""
     run_args: list = field(default_factory=list)
     """Extra ``ctnerf-lite run`` arguments (resolution, protocol)."""
+    video_every: int = 0
+    """Synthetic video (0: not one): ``frames x video_every`` source frames encoded as mp4 (with ``blur_share`` of
+    them smeared by motion blur), cut by ``data_tools.video.extract_frames``, the sharpest of every video_every."""
+    blur_share: float = 0.0
+    """Synthetic video: the share of source frames smeared (in bursts of 4 on average; a random line kernel 3-6 %
+    of the width long)."""
 
 
 CASES = [
@@ -97,6 +103,10 @@ CASES = [
     # (benchmarks/RESULTS.md, *Probes*).
     Case("synth_walk_start", "a walk's slow start, a wall ahead (40 of 300 frames)", trajectory="walk", frames=300,
          seed=32, run_args=["--max-frames", "40"]),
+    # Added 2026-12-24 with `ctnerf-lite frames`: a handheld video's smeared frames and its compression, the sharpest
+    # frame of every 3 kept (a 320x240 probe with 4 deg a source frame: RESULTS.md, *Probes*)
+    Case("synth_blurvideo", "a video, half its frames smeared, mp4: the sharpest of every 3", frames=30, seed=16,
+         video_every=3, blur_share=0.5),
 ]
 
 
@@ -140,12 +150,67 @@ def data_path(c: Case, out: Path) -> Path | None:
         p = SHARED / c.shared
         return p if p.is_dir() else None
     arc = f"_arc{c.arc_deg:g}" if c.arc_deg != 360 else ""
-    p = out / "data" / f"{c.trajectory}_{c.variant}_{c.frames}_{c.size[0]}x{c.size[1]}{arc}_s{c.seed}"
+    vid = f"_video{c.video_every}_blur{c.blur_share:g}" if c.video_every else ""
+    p = out / "data" / f"{c.trajectory}_{c.variant}_{c.frames}_{c.size[0]}x{c.size[1]}{arc}{vid}_s{c.seed}"
+    if c.video_every:
+        if not (p / "transforms.json").is_file():
+            write_video_case(c, p)
+        return p
     if not (p / "transforms.json").is_file():
         from data_tools.synth import write_synthetic
 
         write_synthetic(p, c.trajectory, c.frames, c.size, c.seed, variant=c.variant, arc_deg=c.arc_deg)
     return p
+
+
+def write_video_case(c: Case, p: Path) -> None:
+    """A synthetic video case: render ``frames x video_every`` frames, smear ``blur_share`` of them in bursts (a
+    Markov chain: a smeared frame is followed by a smeared one with probability 3/4; a line kernel of random
+    direction, 3-6 % of the width long, as a quick turn smears), encode ``p/source.mp4`` (mp4v, 30 fps),
+    cut it with ``extract_frames`` into ``p/images`` (the sharpest of every ``video_every``) and write the true
+    poses and depth of the frames kept into ``p/transforms.json`` (for the errors only; ``run`` never trains on
+    them)."""
+    import cv2
+
+    from data_tools import save_transforms
+    from data_tools.synth import make_scene
+    from data_tools.video import extract_frames
+
+    import shutil
+
+    if p.exists():  # an earlier attempt that did not finish: start again
+        shutil.rmtree(p)
+    n = c.frames * c.video_every
+    imgs, deps, K, c2w = make_scene(c.trajectory, n, c.size, c.seed, 3, variant=c.variant, arc_deg=c.arc_deg)
+    rng = np.random.default_rng(c.seed)
+    smeared = np.zeros(n, bool)  # in bursts, as quick turns come: a smeared frame is followed by another at 3/4
+    p_start = 0.25 * c.blur_share / max(1 - c.blur_share, 1e-9)  # the chain's share of smeared frames: blur_share
+    smeared[0] = rng.random() < c.blur_share
+    for i in range(1, n):
+        smeared[i] = rng.random() < (0.75 if smeared[i - 1] else p_start)
+    p.mkdir(parents=True, exist_ok=True)
+    w = cv2.VideoWriter(str(p / "source.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30, c.size)
+    for img, blur in zip(imgs, smeared):
+        bgr = cv2.cvtColor(np.round(np.clip(img, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
+        if blur:
+            L = max(3, round(c.size[0] * rng.uniform(0.03, 0.06))) | 1  # odd: the kernel has a centre pixel
+            a = rng.uniform(0, np.pi)
+            k = np.zeros((L, L), np.float32)
+            cv2.line(k, (round((L - 1) / 2 * (1 - np.cos(a))), round((L - 1) / 2 * (1 - np.sin(a)))),
+                     (round((L - 1) / 2 * (1 + np.cos(a))), round((L - 1) / 2 * (1 + np.sin(a)))), 1.0)
+            bgr = cv2.filter2D(bgr, -1, k / k.sum())
+        w.write(bgr)
+    w.release()
+    rec = extract_frames(p / "source.mp4", p / "images", every=c.video_every)
+    idx = [f["source_frame"] for f in rec["frames"]]
+    names = [Path(f["file_path"]).stem for f in rec["frames"]]
+    (p / "depth").mkdir(exist_ok=True)
+    for name, i in zip(names, idx):
+        np.save(p / "depth" / f"{name}.npy", deps[i])
+    save_transforms(p / "transforms.json", names, K, c2w[idx], c.size, file_paths=[f"images/{n}.png" for n in names],
+                    depth_paths=[f"depth/{n}.npy" for n in names],
+                    extra={"ctnerf_synth_video": {"source_frames": idx, "smeared": np.flatnonzero(smeared).tolist(),
+                                                  "kept_smeared": int(smeared[idx].sum())}})
 
 
 def _opt(args: list, name: str):

@@ -71,6 +71,8 @@ class Case:
     blur_share: float = 0.0
     """Synthetic video: the share of source frames smeared (in bursts of 4 on average; a random line kernel 3-6 %
     of the width long)."""
+    video_sharpest: bool = True
+    """Synthetic video: keep each window's sharpest frame (False: its first, as a fixed-rate cut keeps)."""
 
 
 CASES = [
@@ -150,7 +152,8 @@ def data_path(c: Case, out: Path) -> Path | None:
         p = SHARED / c.shared
         return p if p.is_dir() else None
     arc = f"_arc{c.arc_deg:g}" if c.arc_deg != 360 else ""
-    vid = f"_video{c.video_every}_blur{c.blur_share:g}" if c.video_every else ""
+    vid = (f"_video{c.video_every}_blur{c.blur_share:g}{'' if c.video_sharpest else '_first'}" if c.video_every
+           else "")
     p = out / "data" / f"{c.trajectory}_{c.variant}_{c.frames}_{c.size[0]}x{c.size[1]}{arc}{vid}_s{c.seed}"
     if c.video_every:
         if not (p / "transforms.json").is_file():
@@ -170,13 +173,13 @@ def write_video_case(c: Case, p: Path) -> None:
     cut it with ``extract_frames`` into ``p/images`` (the sharpest of every ``video_every``) and write the true
     poses and depth of the frames kept into ``p/transforms.json`` (for the errors only; ``run`` never trains on
     them)."""
+    import shutil
+
     import cv2
 
     from data_tools import save_transforms
     from data_tools.synth import make_scene
     from data_tools.video import extract_frames
-
-    import shutil
 
     if p.exists():  # an earlier attempt that did not finish: start again
         shutil.rmtree(p)
@@ -201,7 +204,7 @@ def write_video_case(c: Case, p: Path) -> None:
             bgr = cv2.filter2D(bgr, -1, k / k.sum())
         w.write(bgr)
     w.release()
-    rec = extract_frames(p / "source.mp4", p / "images", every=c.video_every)
+    rec = extract_frames(p / "source.mp4", p / "images", every=c.video_every, sharpest=c.video_sharpest)
     idx = [f["source_frame"] for f in rec["frames"]]
     names = [Path(f["file_path"]).stem for f in rec["frames"]]
     (p / "depth").mkdir(exist_ok=True)

@@ -85,6 +85,7 @@ def extract_frames(video, out, *, every: int | None = None, fps: float | None = 
         raise SceneError(f"{video}: every must be >= 1, got {every}")
     if out.exists() and any(p.suffix.lower() in (".png", ".jpg", ".jpeg") for p in out.iterdir()):
         raise SceneError(f"{out}: already holds images; give an empty or new folder (nothing is overwritten)")
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
 
     cap = cv2.VideoCapture(str(video))
@@ -123,9 +124,13 @@ def extract_frames(video, out, *, every: int | None = None, fps: float | None = 
             flush()
     finally:
         cap.release()
-    if decoded == 0:
-        raise SceneError(f"{video}: no frame could be decoded")
-    if len(kept) < 3:
+    if len(kept) < 3:  # nothing usable: leave nothing behind
+        for k in kept:
+            (out / k["file_path"]).unlink()
+        if created:
+            out.rmdir()
+        if decoded == 0:
+            raise SceneError(f"{video}: no frame could be decoded")
         raise SceneError(f"{video}: {decoded} frames at one in {every} give {len(kept)} frames; a run needs at "
                          f"least 3 (lower every / raise fps)")
     med = float(np.median([k["sharpness"] for k in kept])) if sharpest else None

@@ -93,6 +93,7 @@ def test_bad_videos_name_the_file_and_the_problem(tmp_path):
     _video(tmp_path / "v.mp4", 6, set(range(6)))
     with pytest.raises(SceneError, match="give 2 frames; a run needs at least 3"):
         extract_frames(tmp_path / "v.mp4", tmp_path / "h", every=3)
+    assert not (tmp_path / "h").exists()  # nothing left behind
     extract_frames(tmp_path / "v.mp4", tmp_path / "k", every=1)
     with pytest.raises(SceneError, match="k: already holds images"):
         extract_frames(tmp_path / "v.mp4", tmp_path / "k", every=1)

@@ -44,7 +44,7 @@ def cmd_frames(a) -> int:
 
     t0 = time.perf_counter()
     rec = extract_frames(a.video, a.out, every=a.every, fps=None if a.every else a.fps, sharpest=not a.no_sharpest,
-                         width=a.width, max_frames=a.max_frames, ext=a.ext)
+                         width=a.width, max_frames=a.max_frames, ext=a.ext, start_s=a.start, end_s=a.end)
     rule = f"the sharpest of every {rec['every']}" if rec["sharpest"] else f"one in {rec['every']}"
     print(f"wrote {len(rec['frames'])} frames ({rule} of {rec['decoded_frames']}, {rec['size'][0]}x{rec['size'][1]}) "
           f"to {a.out} in {time.perf_counter() - t0:.1f} s")
@@ -572,6 +572,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--width", type=int, default=None, help="resize the frames to this width (default: the video's)")
     f.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     f.add_argument("--ext", choices=["png", "jpg"], default="png")
+    f.add_argument("--start", type=float, default=0.0, help="skip the video before this time (seconds)")
+    f.add_argument("--end", type=float, default=None, help="stop at this time (seconds)")
     f.set_defaults(fn=cmd_frames)
     i = sub.add_parser("info", help="describe a scene folder")
     i.add_argument("path")

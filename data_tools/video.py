@@ -58,12 +58,14 @@ def video_info(path) -> dict:
 
 
 def extract_frames(video, out, *, every: int | None = None, fps: float | None = 2.0, sharpest: bool = True,
-                   width: int | None = None, max_frames: int | None = None, ext: str = "png") -> dict:
+                   width: int | None = None, max_frames: int | None = None, ext: str = "png",
+                   start_s: float = 0.0, end_s: float | None = None) -> dict:
     """Cut ``video`` into an image folder ``out`` that ``load_scene`` / ``run`` read as a sequence.
 
     One frame is kept from each window of ``every`` consecutive source frames (or of ``round(video fps / fps)``
     when ``every`` is None): the sharpest (``sharpest=True``) or the window's first.  ``width`` resizes (area
-    interpolation; None keeps the video's size), ``max_frames`` stops after that many kept frames.  Frames are
+    interpolation; None keeps the video's size), ``max_frames`` stops after that many kept frames, ``start_s`` /
+    ``end_s`` keep only that span of the video (seconds; the windows start at ``start_s``).  Frames are
     decoded one at a time (memory: one window's best frame).  Writes ``out/frame_00000.png`` … and
     ``out/frames.json`` (the source, the rule, and per kept frame its source index, time and sharpness); returns
     that record, with ``blurred``: the kept frames below ``BLUR_SHARE`` of the median sharpness (their window had
@@ -83,6 +85,13 @@ def extract_frames(video, out, *, every: int | None = None, fps: float | None = 
         every = max(1, round(info["fps"] / fps)) if info["fps"] > 0 else 1
     if every < 1:
         raise SceneError(f"{video}: every must be >= 1, got {every}")
+    if start_s < 0 or (end_s is not None and end_s <= start_s):
+        raise SceneError(f"{video}: the span {start_s:g}-{end_s:g} s is empty" if end_s is not None else
+                         f"{video}: start must be >= 0 s, got {start_s:g}")
+    if (start_s or end_s is not None) and info["fps"] <= 0:
+        raise SceneError(f"{video}: the container states no frame rate, so a span in seconds cannot be cut")
+    first = round(start_s * info["fps"]) if start_s else 0  # the span in source frames: [first, stop)
+    stop = round(end_s * info["fps"]) if end_s is not None else None
     if out.exists() and any(p.suffix.lower() in (".png", ".jpg", ".jpeg") for p in out.iterdir()):
         raise SceneError(f"{out}: already holds images; give an empty or new folder (nothing is overwritten)")
     created = not out.exists()
@@ -104,10 +113,10 @@ def extract_frames(video, out, *, every: int | None = None, fps: float | None = 
         kept.append({"file_path": name, "source_frame": i, "time_s": t, "sharpness": round(s, 3) if sharpest else None})
 
     try:
-        while max_frames is None or len(kept) < max_frames:
+        while (max_frames is None or len(kept) < max_frames) and (stop is None or decoded < stop):
             i = decoded
-            if not sharpest and i % every:  # the window's first frame is the one kept: skip the rest undecoded
-                if not cap.grab():
+            if i < first or (not sharpest and (i - first) % every):  # before the span, or not the window's first
+                if not cap.grab():  # (the frame kept): skip it undecoded
                     break
             else:
                 ok, frame = cap.read()
@@ -117,26 +126,27 @@ def extract_frames(video, out, *, every: int | None = None, fps: float | None = 
                 if best is None or s > best[0]:
                     best = (s, i, frame)
             decoded += 1
-            if i % every == every - 1 and best is not None:  # the window is complete
+            if (i - first) % every == every - 1 and best is not None:  # the window is complete
                 flush()
                 best = None
         if best is not None:  # the last, shorter window
             flush()
     finally:
         cap.release()
-    if len(kept) < 3:  # nothing usable: leave nothing behind
+    if len(kept) < 3:  # nothing usable: leave nothing behind (decoded counts the frames skipped before the span)
         for k in kept:
             (out / k["file_path"]).unlink()
         if created:
             out.rmdir()
-        if decoded == 0:
-            raise SceneError(f"{video}: no frame could be decoded")
-        raise SceneError(f"{video}: {decoded} frames at one in {every} give {len(kept)} frames; a run needs at "
-                         f"least 3 (lower every / raise fps)")
+        if decoded <= first:
+            raise SceneError(f"{video}: no frame could be decoded" + (f" from {start_s:g} s on" if first else ""))
+        raise SceneError(f"{video}: {decoded - first} frames at one in {every} give {len(kept)} frames; a run needs "
+                         f"at least 3 (lower every / raise fps)")
     med = float(np.median([k["sharpness"] for k in kept])) if sharpest else None
     blurred = [k["file_path"] for k in kept if sharpest and k["sharpness"] < BLUR_SHARE * med]
     h, w = cv2.imread(str(out / kept[0]["file_path"])).shape[:2]
-    rec = {"video": str(video.resolve()), "video_fps": info["fps"], "decoded_frames": decoded, "every": every,
+    rec = {"video": str(video.resolve()), "video_fps": info["fps"], "decoded_frames": decoded - first,
+           "span_frames": [first, decoded], "every": every,
            "sharpest": sharpest, "size": [w, h], "median_sharpness": med, "blurred": blurred, "frames": kept}
     (out / "frames.json").write_text(json.dumps(rec, indent=2))
     return rec

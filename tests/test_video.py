@@ -78,6 +78,17 @@ def test_fps_sets_the_window_from_the_video_rate(tmp_path):
     assert rec["frames"][1]["time_s"] == pytest.approx(rec["frames"][1]["source_frame"] / 30.0)
 
 
+def test_a_span_in_seconds_cuts_the_windows_from_its_start(tmp_path):
+    _video(tmp_path / "v.mp4", 30, {12, 16, 21}, fps=10.0)
+    rec = extract_frames(tmp_path / "v.mp4", tmp_path / "f", every=4, start_s=1.1, end_s=2.3)  # frames 11-22
+    assert [f["source_frame"] for f in rec["frames"]] == [12, 16, 21]  # windows 11-14, 15-18, 19-22
+    assert rec["span_frames"] == [11, 23] and rec["decoded_frames"] == 12
+    with pytest.raises(SceneError, match="the span 2-1 s is empty"):
+        extract_frames(tmp_path / "v.mp4", tmp_path / "g", start_s=2.0, end_s=1.0)
+    with pytest.raises(SceneError, match="no frame could be decoded from 5 s on"):
+        extract_frames(tmp_path / "v.mp4", tmp_path / "h", start_s=5.0)
+
+
 def test_a_window_without_a_sharp_frame_is_reported_blurred(tmp_path):
     _video(tmp_path / "v.mp4", 12, set(range(12)) - {6, 7, 8})
     rec = extract_frames(tmp_path / "v.mp4", tmp_path / "f", every=3)

@@ -167,53 +167,12 @@ def data_path(c: Case, out: Path) -> Path | None:
 
 
 def write_video_case(c: Case, p: Path) -> None:
-    """A synthetic video case: render ``frames x video_every`` frames, smear ``blur_share`` of them in bursts (a
-    Markov chain: a smeared frame is followed by a smeared one with probability 3/4; a line kernel of random
-    direction, 3-6 % of the width long, as a quick turn smears), encode ``p/source.mp4`` (mp4v, 30 fps),
-    cut it with ``extract_frames`` into ``p/images`` (the sharpest of every ``video_every``) and write the true
-    poses and depth of the frames kept into ``p/transforms.json`` (for the errors only; ``run`` never trains on
-    them)."""
-    import shutil
+    """A synthetic video case: ``data_tools.synth.write_synthetic_video`` (an mp4 with ``blur_share`` of its
+    frames smeared in bursts, cut by ``extract_frames``, the truth of the frames kept beside them)."""
+    from data_tools.synth import write_synthetic_video
 
-    import cv2
-
-    from data_tools import save_transforms
-    from data_tools.synth import make_scene
-    from data_tools.video import extract_frames
-
-    if p.exists():  # an earlier attempt that did not finish: start again
-        shutil.rmtree(p)
-    n = c.frames * c.video_every
-    imgs, deps, K, c2w = make_scene(c.trajectory, n, c.size, c.seed, 3, variant=c.variant, arc_deg=c.arc_deg)
-    rng = np.random.default_rng(c.seed)
-    smeared = np.zeros(n, bool)  # in bursts, as quick turns come: a smeared frame is followed by another at 3/4
-    p_start = 0.25 * c.blur_share / max(1 - c.blur_share, 1e-9)  # the chain's share of smeared frames: blur_share
-    smeared[0] = rng.random() < c.blur_share
-    for i in range(1, n):
-        smeared[i] = rng.random() < (0.75 if smeared[i - 1] else p_start)
-    p.mkdir(parents=True, exist_ok=True)
-    w = cv2.VideoWriter(str(p / "source.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30, c.size)
-    for img, blur in zip(imgs, smeared):
-        bgr = cv2.cvtColor(np.round(np.clip(img, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
-        if blur:
-            L = max(3, round(c.size[0] * rng.uniform(0.03, 0.06))) | 1  # odd: the kernel has a centre pixel
-            a = rng.uniform(0, np.pi)
-            k = np.zeros((L, L), np.float32)
-            cv2.line(k, (round((L - 1) / 2 * (1 - np.cos(a))), round((L - 1) / 2 * (1 - np.sin(a)))),
-                     (round((L - 1) / 2 * (1 + np.cos(a))), round((L - 1) / 2 * (1 + np.sin(a)))), 1.0)
-            bgr = cv2.filter2D(bgr, -1, k / k.sum())
-        w.write(bgr)
-    w.release()
-    rec = extract_frames(p / "source.mp4", p / "images", every=c.video_every, sharpest=c.video_sharpest)
-    idx = [f["source_frame"] for f in rec["frames"]]
-    names = [Path(f["file_path"]).stem for f in rec["frames"]]
-    (p / "depth").mkdir(exist_ok=True)
-    for name, i in zip(names, idx):
-        np.save(p / "depth" / f"{name}.npy", deps[i])
-    save_transforms(p / "transforms.json", names, K, c2w[idx], c.size, file_paths=[f"images/{n}.png" for n in names],
-                    depth_paths=[f"depth/{n}.npy" for n in names],
-                    extra={"ctnerf_synth_video": {"source_frames": idx, "smeared": np.flatnonzero(smeared).tolist(),
-                                                  "kept_smeared": int(smeared[idx].sum())}})
+    write_synthetic_video(p, c.trajectory, c.frames, c.size, c.seed, variant=c.variant, arc_deg=c.arc_deg,
+                          every=c.video_every, blur_share=c.blur_share, sharpest=c.video_sharpest)
 
 
 def _opt(args: list, name: str):

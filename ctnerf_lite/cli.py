@@ -30,6 +30,15 @@ def cmd_synth(a) -> int:
     from data_tools.synth import write_synthetic
 
     t0 = time.perf_counter()
+    if a.video_every:
+        from data_tools.synth import write_synthetic_video
+
+        out = write_synthetic_video(a.out, a.trajectory, a.frames, a.size, a.seed, a.ss, a.variant, a.arc_deg,
+                                    every=a.video_every, blur_share=a.blur_share, sharpest=not a.no_sharpest)
+        print(f"wrote {out / 'source.mp4'} ({a.frames * a.video_every} frames, {a.size[0]}x{a.size[1]}, "
+              f"{a.trajectory}, {a.variant}, {a.blur_share:.0%} smeared) and its {a.frames} frames cut by frames "
+              f"to {out} with their true poses in {time.perf_counter() - t0:.1f} s")
+        return 0
     out = write_synthetic(a.out, a.trajectory, a.frames, a.size, a.seed, a.ss, a.variant, a.arc_deg)
     print(f"wrote {a.frames} frames ({a.size[0]}x{a.size[1]}, {a.trajectory}, {a.variant}) to {out} "
           f"in {time.perf_counter() - t0:.1f} s")
@@ -562,6 +571,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scene: room (default), weak texture, repetitive texture, distant background, small objects "
                         "on a table, dark background (object-centric), light (lighting change along the path)")
     s.add_argument("--arc-deg", type=float, default=360.0, help="orbit span in degrees (frames are arc/N apart)")
+    s.add_argument("--video-every", type=int, default=0,
+                   help="write a video instead: FRAMES x N frames as OUT/source.mp4, some smeared, and the FRAMES "
+                        "that `frames` keeps (the sharpest of every N) with their true poses")
+    s.add_argument("--blur-share", type=float, default=0.5, help="with --video-every: share of frames smeared")
+    s.add_argument("--no-sharpest", action="store_true", help="with --video-every: keep each window's first frame")
     s.set_defaults(fn=cmd_synth)
     f = sub.add_parser("frames", help="cut a video into an image folder for run (the sharpest frame of every N)")
     f.add_argument("video")

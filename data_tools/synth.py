@@ -496,5 +496,68 @@ def write_synthetic(out, kind: str = "orbit", frames: int = 30, size=(160, 120),
     return out
 
 
+def smear_kernel(length: int, angle: float) -> np.ndarray:
+    """Motion blur: a line kernel [L, L] (L odd) in direction ``angle`` (radians), summing to 1."""
+    import cv2
+
+    c = (length - 1) / 2
+    k = np.zeros((length, length), np.float32)
+    cv2.line(k, (round(c * (1 - np.cos(angle))), round(c * (1 - np.sin(angle)))),
+             (round(c * (1 + np.cos(angle))), round(c * (1 + np.sin(angle)))), 1.0)
+    return k / k.sum()
+
+
+def write_synthetic_video(out, kind: str = "orbit", frames: int = 30, size=(160, 120), seed: int = 0,
+                          ss: int = 3, variant: str = "room", arc_deg: float = 360.0, every: int = 3,
+                          blur_share: float = 0.5, sharpest: bool = True) -> Path:
+    """A hand-held-like video and the folder ``ctnerf-lite frames`` cuts from it, with the truth for the errors.
+
+    Renders ``frames x every`` frames, smears ``blur_share`` of them in bursts (a Markov chain: a smeared frame is
+    followed by a smeared one with probability 3/4, so bursts of 4 on average; a line kernel of random direction,
+    3-6 % of the width long, as a quick turn smears), encodes ``out/source.mp4`` (mp4v, 30 fps), cuts it with
+    :func:`data_tools.video.extract_frames` into ``out/images`` (the sharpest of every ``every``, or each window's
+    first) and writes the true poses and depth of the frames kept into ``out/transforms.json`` (``run`` uses them
+    for the errors only), with the source frames kept and which were smeared.  Deterministic.
+    """
+    import shutil
+
+    import cv2
+
+    from .video import extract_frames
+    from .writers import save_transforms
+
+    out = Path(out)
+    if out.exists():  # an earlier attempt that did not finish: start again
+        shutil.rmtree(out)
+    n = frames * every
+    imgs, deps, K, c2w = make_scene(kind, n, size, seed, ss, variant=variant, arc_deg=arc_deg)
+    rng = np.random.default_rng(seed)
+    smeared = np.zeros(n, bool)  # in bursts, as quick turns come: a smeared frame is followed by another at 3/4
+    p_start = 0.25 * blur_share / max(1 - blur_share, 1e-9)  # the chain's share of smeared frames: blur_share
+    smeared[0] = rng.random() < blur_share
+    for i in range(1, n):
+        smeared[i] = rng.random() < (0.75 if smeared[i - 1] else p_start)
+    out.mkdir(parents=True, exist_ok=True)
+    w = cv2.VideoWriter(str(out / "source.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30, tuple(size))
+    for img, blur in zip(imgs, smeared):
+        bgr = cv2.cvtColor(np.round(np.clip(img, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
+        if blur:
+            length = max(3, round(size[0] * rng.uniform(0.03, 0.06))) | 1  # odd: the kernel has a centre pixel
+            bgr = cv2.filter2D(bgr, -1, smear_kernel(length, rng.uniform(0, np.pi)))
+        w.write(bgr)
+    w.release()
+    rec = extract_frames(out / "source.mp4", out / "images", every=every, sharpest=sharpest)
+    idx = [f["source_frame"] for f in rec["frames"]]
+    names = [Path(f["file_path"]).stem for f in rec["frames"]]
+    (out / "depth").mkdir(exist_ok=True)
+    for name, i in zip(names, idx):
+        np.save(out / "depth" / f"{name}.npy", deps[i])
+    save_transforms(out / "transforms.json", names, K, c2w[idx], size, file_paths=[f"images/{m}.png" for m in names],
+                    depth_paths=[f"depth/{m}.npy" for m in names],
+                    extra={"ctnerf_synth_video": {"source_frames": idx, "smeared": np.flatnonzero(smeared).tolist(),
+                                                  "kept_smeared": int(smeared[idx].sum())}})
+    return out
+
+
 __all__ = ["cast", "render", "true_matches", "intrinsics", "look_at", "trajectory", "make_scene", "write_synthetic",
-           "value_noise", "fbm", "scene_spec", "VARIANTS", "lighting"]
+           "value_noise", "fbm", "scene_spec", "VARIANTS", "lighting", "write_synthetic_video", "smear_kernel"]

@@ -11,6 +11,7 @@ import pytest
 
 from ctnerf_lite.cli import main
 from data_tools import SceneError, load_scene
+from data_tools.synth import write_synthetic_video
 from data_tools.video import extract_frames, sharpness
 
 W, H = 96, 72
@@ -122,3 +123,20 @@ def test_cli_frames_then_run_says_what_to_do(tmp_path, capsys):
     assert main(["run", str(tmp_path / "v.mp4"), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "ctnerf-lite frames" in err and not (tmp_path / "r").exists()
+
+
+def test_a_synthetic_video_comes_with_the_truth_of_the_frames_kept(tmp_path):
+    kw = dict(frames=5, size=(48, 36), seed=3, ss=1, arc_deg=60.0, every=3, blur_share=0.5)
+    out = write_synthetic_video(tmp_path / "a", **kw)
+    frames = json.loads((out / "images" / "frames.json").read_text())
+    truth = json.loads((out / "transforms.json").read_text())["ctnerf_synth_video"]
+    kept = [f["source_frame"] for f in frames["frames"]]
+    assert truth["source_frames"] == kept and [k // 3 for k in kept] == list(range(5))  # one from each window
+    assert truth["kept_smeared"] == len(set(kept) & set(truth["smeared"]))
+    scene = load_scene(out)
+    assert len(scene) == 5 and scene.c2w is not None and scene.depth is not None
+    write_synthetic_video(tmp_path / "b", **kw)  # deterministic
+    assert (out / "source.mp4").read_bytes() == (tmp_path / "b" / "source.mp4").read_bytes()
+    assert main(["synth", str(tmp_path / "c"), "--frames", "4", "--size", "48x36", "--ss", "1",
+                 "--video-every", "2"]) == 0
+    assert len(load_scene(tmp_path / "c")) == 4

@@ -207,6 +207,11 @@ def centre_sd_summary(reg: list) -> dict:
 def registration_report(scene, res) -> dict:
     """report.json: which frames were registered, and for the others why (frame_quality's records)."""
     per = [{"name": scene.names[r["frame"]], **r} for r in res.quality]
+    video = scene.meta.get("video")
+    if video:  # frames cut from a video: where in it each one is
+        for r in per:
+            r.update({f"video_{k}": v for k, v in video["frames"].get(Path(scene.file_paths[r["frame"]]).name,
+                                                                       {}).items()})
     bad = [r for r in per if not r["registered"]]
     return {"frames": len(scene), "registered": len(per) - len(bad),
             "unregistered": [{"name": r["name"], "frame": r["frame"], "reason": r["reason"]} for r in bad],
@@ -216,6 +221,7 @@ def registration_report(scene, res) -> dict:
             "warnings": res.warnings,
             **rotation_sd_summary(per),
             **({"keyframes": [scene.names[k] for k in res.keyframes]} if res.keyframes is not None else {}),
+            **({"video": video["video"]} if video else {}),
             "per_frame": per}
 
 

@@ -531,4 +531,9 @@ def load_scene(path, *, downscale: float | None = 1, width: int | None = None, s
         scene = read_colmap(d)
     else:
         scene = read_image_folder(path / "images" if (path / "images").is_dir() else path, fov_deg)
+    from .video import frames_record
+
+    video = frames_record(scene)  # frames cut from a video by `ctnerf-lite frames`: which source frame each is
+    if video is not None:
+        scene.meta["video"] = video
     return scene.resized(width=width, downscale=None if width is not None else downscale)

@@ -186,6 +186,9 @@ class Scene:
                  f"depth    : {'yes' if self.depth is not None else 'no'}"]
         if self.bounds is not None:
             lines.append(f"bounds   : near={self.bounds[0]:.3f} far={self.bounds[1]:.3f}")
+        if self.meta.get("video"):
+            v = self.meta["video"]
+            lines.append(f"video    : cut from {v['video']}, one frame of every {v['every']} (frames.json)")
         if self.c2w is not None:
             C = self.c2w[:, :3, 3]
             lines.append(f"extent   : {np.linalg.norm(C.max(0) - C.min(0)):.3f} (camera-centre bbox diagonal)")

@@ -150,3 +150,22 @@ def extract_frames(video, out, *, every: int | None = None, fps: float | None = 
            "sharpest": sharpest, "size": [w, h], "median_sharpness": med, "blurred": blurred, "frames": kept}
     (out / "frames.json").write_text(json.dumps(rec, indent=2))
     return rec
+
+
+def frames_record(scene) -> dict | None:
+    """The ``frames.json`` that ``extract_frames`` wrote beside a scene's images, reduced to what a run reports:
+    ``{"video", "every", "frames": {image file name: {"source_frame", "time_s"}}}``; None where there is none (or
+    it does not parse, or lists none of the scene's images)."""
+    folder = Path(scene.root) / Path(scene.file_paths[0]).parent
+    f = folder / "frames.json"
+    if not f.is_file():
+        return None
+    try:
+        rec = json.loads(f.read_text())
+        by_name = {Path(k["file_path"]).name: {"source_frame": int(k["source_frame"]), "time_s": k.get("time_s")}
+                   for k in rec["frames"]}
+    except (ValueError, KeyError, TypeError):
+        return None
+    if not any(Path(fp).name in by_name for fp in scene.file_paths):
+        return None
+    return {"video": rec.get("video"), "every": rec.get("every"), "frames": by_name}

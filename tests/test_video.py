@@ -140,3 +140,19 @@ def test_a_synthetic_video_comes_with_the_truth_of_the_frames_kept(tmp_path):
     assert main(["synth", str(tmp_path / "c"), "--frames", "4", "--size", "48x36", "--ss", "1",
                  "--video-every", "2"]) == 0
     assert len(load_scene(tmp_path / "c")) == 4
+
+
+def test_a_run_on_cut_frames_says_where_in_the_video_each_frame_is(tmp_path, capsys):
+    out = write_synthetic_video(tmp_path / "v", frames=6, size=(48, 36), seed=1, ss=1, arc_deg=72.0, every=2)
+    kept = {f["file_path"]: f for f in json.loads((out / "images" / "frames.json").read_text())["frames"]}
+    assert main(["info", str(out)]) == 0
+    assert f"video    : cut from {out / 'source.mp4'}, one frame of every 2 (frames.json)" in capsys.readouterr().out
+    fast = ["--preset", "smoke", "--set=beta_init=20", "--set=beta_track=2", "--set=beta_window=2",
+            "--set=beta_global=2", "--set=beta_post=5", "--set=batch_rays=64", "--set=n_samples=8",
+            "--set=quality_min_matches=0"]
+    main(["run", str(out), "--out", str(tmp_path / "r"), *fast])  # the verdict on so small a video is not the point
+    rep = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert rep["video"] == str(out / "source.mp4") and len(rep["per_frame"]) == 6
+    for r in rep["per_frame"]:
+        k = kept[f"{r['name']}.png"]
+        assert (r["video_source_frame"], r["video_time_s"]) == (k["source_frame"], k["time_s"])

@@ -335,6 +335,10 @@ class Config:
     """A pair without parallax is warned of unless the final BA's tracks fix the later frame's step to within this
     share of the scene's depth (1-sigma of its centre relative to the frame before; a pause or a pan inside a
     sequence that moves elsewhere is fixed by points triangulated from other frames)."""
+    warn_field_ratio: float = 4.0
+    """Warn (stderr, report.json) when the field's photometric loss at the end is more than this many times its
+    loss after the first global BA: it no longer fits the images (its renders and depth are not to be trusted;
+    the poses rest on the tracks).  On the suites' runs it ends at most 2.5x; 0 = never."""
     test_every: int = 0
     """Hold out every n-th frame (frames 7, 15, 23, ... for 8: the paper's protocol) as test views; 0 = none (every
     frame trains and is posed by the incremental chain: the default, what a pose tool is for)."""
@@ -423,6 +427,7 @@ RANGES = {
     "mv_min_inlier_share": (0, 1), "link_contest_px": (0, INF), "verify_turn_deg": (0, 90), "mv_frame_px": (0, INF),
     "defer_sampson_px": (0, INF), "defer_min_matches": (0, 1 << 24),
     "warn_min_matches": (0, 1 << 24), "warn_max_centre_sd": (0, INF), "defer_retry_every": (1, 1 << 16),
+    "warn_field_ratio": (0, INF),
     "dense_below": (0, 1 << 24),
     "test_every": (0, 1 << 16),
     "seed": (0, 2**63 - 1), "threads": (0, 1024),

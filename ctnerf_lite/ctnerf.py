@@ -2052,6 +2052,24 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px:
     return recs
 
 
+def field_warning(log: list, max_ratio: float = 4.0) -> dict | None:
+    """Whether the field still fits the images at the end: its photometric loss in the last ``refit`` (else
+    ``post``) stage against the first ``global`` stage's, both from the log.  A field trained on poses that were
+    far off (the final BA then moving them by many degrees) or that diverged ends several times worse, though the
+    poses may be right; its renders and rendered depth are then not to be trusted.  -> a warning {"frame": None,
+    "kind": "field-fit", "message"} when the ratio exceeds ``max_ratio`` (> 0), else None."""
+    first = next((e["photo"] for e in log if e.get("stage") == "global" and np.isfinite(e.get("photo", np.nan))),
+                 None)
+    last = next((e["photo"] for e in reversed(log) if e.get("stage") in ("refit", "post")
+                 and np.isfinite(e.get("photo", np.nan))), None)
+    if max_ratio <= 0 or first is None or last is None or first <= 0 or last <= max_ratio * first:
+        return None
+    return {"frame": None, "kind": "field-fit",
+            "message": f"the field does not fit the images: its photometric loss ends at {last:.4f}, "
+                       f"{last / first:.1f}x its {first:.4f} after the first global BA (> {max_ratio:g}x); its renders "
+                       f"and rendered depth are not to be trusted (the poses rest on the tracks' bundle adjustment)"}
+
+
 def chain_warnings(c2w, Ks, pairs: dict, frames: list, min_matches: int = 25, min_parallax_px: float = 0.5,
                    jump_ratio: float = 5.0, names: list | None = None, centre_sd: dict | None = None,
                    max_centre_sd: float = 0.01) -> list:
@@ -3820,6 +3838,8 @@ class Optimiser:
             self.pair(a, b)  # consecutive registered frames are judged on their own matches
         warn = chain_warnings(self.poses().detach(), self.Ks, self.sparse_pairs(), reg, self.cfg.warn_min_matches,
                               names=self.names, centre_sd=csd, max_centre_sd=self.cfg.warn_max_centre_sd)
+        fw = field_warning(self.log, self.cfg.warn_field_ratio)
+        warn += [fw] if fw else []
         return Result(c2w, self.field, self.log, list(self.train),
                       list(self.test), self.box, self.near, self.far, self.cfg,
                       [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], q, warn, self.keyframes)

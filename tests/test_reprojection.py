@@ -885,6 +885,21 @@ def test_centre_sd_predicts_the_spread_of_a_turn_in_place_and_quiets_its_warning
     assert chain_warnings(c2w, Ks, pairs, chain, centre_sd=pred, max_centre_sd=0.001)[0]["frame"] == 2
     assert [w["frame"] for w in chain_warnings(c2w, Ks, pairs, chain, centre_sd=unseen)] == [2]
 
+
+def test_a_field_that_ends_far_worse_than_it_began_is_warned_of():
+    """field_warning compares the last refit (else post) stage's photometric loss with the first global BA's; the
+    log entries are written here by hand, NaN losses (deferred frames' lines) skipped."""
+    from ctnerf_lite.ctnerf import field_warning
+
+    log = [{"stage": "init", "photo": 0.001}, {"stage": "global", "photo": float("nan")},
+           {"stage": "global", "photo": 0.01}, {"stage": "global", "photo": 0.5}, {"stage": "post", "photo": 0.03}]
+    assert field_warning(log) is None  # 3x: within 4x
+    w = field_warning(log + [{"stage": "refit", "photo": 0.05}])
+    assert w["kind"] == "field-fit" and w["frame"] is None and "5.0x its 0.0100" in w["message"]
+    assert field_warning(log + [{"stage": "refit", "photo": 0.05}], max_ratio=0) is None  # off
+    assert field_warning(log + [{"stage": "refit", "photo": 0.05}], max_ratio=6.0) is None
+    assert field_warning([{"stage": "post", "photo": 1.0}]) is None  # no global BA (BARF): nothing to compare
+
 def _line_matcher(centres, n_pts=400, seed=0, fov_half=0.6, yaw_deg=0.0, f=120.0, spread=(2.0, 1.5)):
     """Exact matches between cameras at ``centres`` [N,3] looking down +z, camera k turned k * ``yaw_deg`` about y,
     at points 3-5 deep: each pair's matches are the points both see within ``fov_half`` (tan of the half field of

@@ -169,8 +169,12 @@ def data_path(c: Case, out: Path) -> Path | None:
 def write_video_case(c: Case, p: Path) -> None:
     """A synthetic video case: ``data_tools.synth.write_synthetic_video`` (an mp4 with ``blur_share`` of its
     frames smeared in bursts, cut by ``extract_frames``, the truth of the frames kept beside them)."""
+    import shutil
+
     from data_tools.synth import write_synthetic_video
 
+    if p.exists():  # an earlier attempt that did not finish (the case's data is a cache): start again
+        shutil.rmtree(p)
     write_synthetic_video(p, c.trajectory, c.frames, c.size, c.seed, variant=c.variant, arc_deg=c.arc_deg,
                           every=c.video_every, blur_share=c.blur_share, sharpest=c.video_sharpest)
 

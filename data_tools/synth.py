@@ -517,18 +517,18 @@ def write_synthetic_video(out, kind: str = "orbit", frames: int = 30, size=(160,
     3-6 % of the width long, as a quick turn smears), encodes ``out/source.mp4`` (mp4v, 30 fps), cuts it with
     :func:`data_tools.video.extract_frames` into ``out/images`` (the sharpest of every ``every``, or each window's
     first) and writes the true poses and depth of the frames kept into ``out/transforms.json`` (``run`` uses them
-    for the errors only), with the source frames kept and which were smeared.  Deterministic.
+    for the errors only), with the source frames kept and which were smeared.  Deterministic.  ``out`` must be new
+    or empty (nothing is overwritten).
     """
-    import shutil
-
     import cv2
 
+    from .scene import SceneError
     from .video import extract_frames
     from .writers import save_transforms
 
     out = Path(out)
-    if out.exists():  # an earlier attempt that did not finish: start again
-        shutil.rmtree(out)
+    if out.exists() and any(out.iterdir()):
+        raise SceneError(f"{out}: is not empty; a synthetic video is written into a new or empty folder")
     n = frames * every
     imgs, deps, K, c2w = make_scene(kind, n, size, seed, ss, variant=variant, arc_deg=arc_deg)
     rng = np.random.default_rng(seed)
@@ -539,6 +539,8 @@ def write_synthetic_video(out, kind: str = "orbit", frames: int = 30, size=(160,
         smeared[i] = rng.random() < (0.75 if smeared[i - 1] else p_start)
     out.mkdir(parents=True, exist_ok=True)
     w = cv2.VideoWriter(str(out / "source.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30, tuple(size))
+    if not w.isOpened():
+        raise SceneError(f"{out / 'source.mp4'}: OpenCV cannot encode mp4v video here")
     for img, blur in zip(imgs, smeared):
         bgr = cv2.cvtColor(np.round(np.clip(img, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
         if blur:

@@ -136,6 +136,9 @@ def test_a_synthetic_video_comes_with_the_truth_of_the_frames_kept(tmp_path):
     scene = load_scene(out)
     assert len(scene) == 5 and scene.c2w is not None and scene.depth is not None
     write_synthetic_video(tmp_path / "b", **kw)  # deterministic
+    with pytest.raises(SceneError, match="b: is not empty"):  # and never written over an existing folder
+        write_synthetic_video(tmp_path / "b", **kw)
+    assert (tmp_path / "b" / "source.mp4").is_file()
     assert (out / "source.mp4").read_bytes() == (tmp_path / "b" / "source.mp4").read_bytes()
     assert main(["synth", str(tmp_path / "c"), "--frames", "4", "--size", "48x36", "--ss", "1",
                  "--video-every", "2"]) == 0

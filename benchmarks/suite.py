@@ -232,7 +232,8 @@ def run_case(c: Case, preset: str, out: Path, fresh: bool, colmap: bool, threads
         row.update(frames=met.get("frames"), registered=met.get("registered", met.get("frames")),
                    rot_mean=met.get("rot_mean_deg"), rot_median=met.get("rot_median_deg"),
                    trans_rel=met.get("trans_rel"), rot_max=met.get("rot_max_deg"), align_sd=met.get("align_rot_sd_deg"),
-                   rel_rot=met.get("rel_rot_mean_deg"))
+                   rel_rot=met.get("rel_rot_mean_deg"),
+                   parts=[{"frames": len(p["frames"]), "rot_mean": p["rot_mean_deg"]} for p in met.get("parts", [])])
         row["status"] = "ok" if row["exit"] == 0 else f"exit {row['exit']}"
         row["depth_err"] = depth_error(run_dir)
         row["depth_err_points"] = depth_error(run_dir, "depth_err_points")
@@ -289,6 +290,7 @@ def rescore(c: Case, row: dict, preset: str, out: Path, tag: str = "") -> dict:
     e_all, e_reg = errors(c2w, scene.c2w), errors(c2w, scene.c2w, reg)
     row = dict(row, registered=len(reg), rot_mean_all=e_all["rot_mean"], rescored=True,
                unregistered=[r["frame"] for r in q if not r["registered"]])
+    row.pop("parts", None)  # the other parts need the run's optimiser (their BA, their re-runs): not rescored
     # the exit status ctnerf-lite run would give with today's verdict
     row["exit"] = int(too_few_registered(len(reg), len(scene), state["config"].get("n_init", cfg.n_init)))
     row["status"] = "ok" if row["exit"] == 0 else "exit 1"
@@ -352,6 +354,8 @@ def table(rows: list) -> str:
             reg += f" (all: {r['rot_mean_all']:.1f}°)"
         if r.get("status") != "ok":
             reg += f" ({r.get('status')})"
+        for p in r.get("parts") or []:  # another model, of its own axes and scale (parts/<n>/transforms.json)
+            reg += f"; + part of {p['frames']} at {p['rot_mean']:.2f}°"
         lines.append(
             f"| {r['case']} | {r['what']} | {r.get('frames')} | {r.get('size')} | {reg} | "
             f"{_f(r.get('rot_mean'))} / {_f(r.get('rot_median'))} | {_f(r.get('trans_rel'), '{:.2%}')} | "
@@ -383,6 +387,12 @@ def table(rows: list) -> str:
         lines.append(f"\n**{len(ok)} cases: mean of the mean rotation errors {rm.mean():.2f}°, "
                      f"median {np.median(rm):.2f}°, "
                      f"worst {rm.max():.2f}° ({worst['case']}); {sum(r <= 1.0 for r in rm)} of {len(ok)} at ≤ 1°.**")
+        parts = [p for r in rows for p in r.get("parts") or []]
+        if parts:
+            pm = np.array([p["rot_mean"] for p in parts])
+            lines.append(f"Other parts (models of their own axes and scale, `parts/<n>/transforms.json`; errors "
+                         f"aligned on each): {len(parts)} in {sum(bool(r.get('parts')) for r in rows)} cases, "
+                         f"{sum(p['frames'] for p in parts)} frames, mean {pm.mean():.2f}°, worst {pm.max():.2f}°.")
         cm = [r for r in ok if r.get("colmap_rot_mean") is not None]
         if cm:
             c = np.array([r["colmap_rot_mean"] for r in cm])

@@ -219,6 +219,8 @@ def registration_report(scene, res) -> dict:
                            "max_sampson_px": res.cfg.quality_max_sampson_px,
                            "warn_min_matches": res.cfg.warn_min_matches},
             "warnings": res.warnings,
+            "parts": [{"part": n, "file": f"parts/{n}/transforms.json", "frames": [scene.names[k] for k in fr],
+                       "frame_index": list(fr)} for n, (fr, _) in enumerate(res.parts, 1)],
             **rotation_sd_summary(per),
             **({"keyframes": [scene.names[k] for k in res.keyframes]} if res.keyframes is not None else {}),
             **({"video": video["video"]} if video else {}),
@@ -239,6 +241,18 @@ def write_outputs(out: Path, scene, res, cfg, metrics=None, report=None):
                                       "frames_in": len(scene), "frame_index": keep,
                                       **({"keyframes": res.keyframes} if res.keyframes is not None else {}),
                                       "unregistered": [scene.names[i] for i in range(len(scene)) if i not in keep]}})
+    for old in sorted(out.glob("parts/*/transforms.json")):  # an earlier run's parts: never left to mislead
+        old.unlink()
+        if not any(old.parent.iterdir()):
+            old.parent.rmdir()
+    for n, (fr, c2w) in enumerate(res.parts if report is not None else [], 1):
+        save_transforms(out / "parts" / str(n) / "transforms.json", [scene.names[i] for i in fr], scene.Ks[fr], c2w,
+                        scene.size, file_paths=[scene.file_paths[i] for i in fr],
+                        extra={"ctnerf": {"units": "this part's own (not tied to the main reconstruction's axes or "
+                                                   "scale)", "part": n, "method": cfg.method, "preset": cfg.preset,
+                                          "frames_in": len(scene), "frame_index": list(fr)}})
+    if (out / "parts").is_dir() and not any((out / "parts").iterdir()):
+        (out / "parts").rmdir()
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     write_log(out / "log.jsonl", res.log)
     if report is not None:
@@ -284,7 +298,24 @@ def evaluate_poses(res, gt_c2w) -> dict:
             "rel_rot_mean_deg": float(relative_rotation_errors_deg(res.c2w[idx], gt_c2w[idx]).mean())
             if len(idx) >= 2 else None,  # every pair of those frames, no alignment
             "rot_deg": [round(float(v), 4) if np.isfinite(v) else None for v in err["rot_deg"]],
-            "trans": [round(float(v), 5) if np.isfinite(v) else None for v in err["trans"]]}
+            "trans": [round(float(v), 5) if np.isfinite(v) else None for v in err["trans"]],
+            "parts": [part_errors(fr, c2w, gt_c2w[fr], extent) for fr, c2w in res.parts]}
+
+
+def part_errors(frames, c2w, gt_c2w, extent: float) -> dict:
+    """A part's pose errors (:attr:`ctnerf_lite.ctnerf.Result.parts`), Sim(3)-aligned on its own centres (its axes and
+    scale are its own): mean rotation error, centre error over the whole trajectory's ``extent``, the alignment's
+    rotation 1-sigma (few centres fix it loosely) and every pair's relative rotation error (no alignment)."""
+    import numpy as np
+
+    from ctnerf_lite.ctnerf import alignment_rotation_sd_deg, pose_errors, relative_rotation_errors_deg
+
+    err = pose_errors(c2w, gt_c2w)
+    sd = alignment_rotation_sd_deg(c2w, gt_c2w, err["sim3"])
+    return {"frames": list(frames), "rot_mean_deg": err["rot_mean"], "rot_max_deg": float(err["rot_deg"].max()),
+            "trans_rel": float(err["trans_mean"] / max(extent, 1e-12)),
+            "align_rot_sd_deg": sd if np.isfinite(sd) else None,
+            "rel_rot_mean_deg": float(relative_rotation_errors_deg(c2w, gt_c2w).mean())}
 
 
 def cmd_run(a) -> int:
@@ -462,6 +493,13 @@ def cmd_run(a) -> int:
         more = f" and {len(report['unregistered']) - 5} more" if len(report["unregistered"]) > 5 else ""
         print(f"warning: {n - k} of {n} frames could not be registered and are left out of transforms.json: "
               f"{names}{more}; see {out / 'report.json'}", file=sys.stderr)
+    if report["parts"]:
+        from ctnerf_lite.ctnerf import _span
+
+        said = "; ".join(f"frames {_span(p['frame_index'])} -> {out / p['file']}" for p in report["parts"])
+        print(f"warning: the sequence was reconstructed in {len(report['parts']) + 1} parts that no verified match "
+              f"ties together: transforms.json holds the main one; the other {len(report['parts'])}, each in axes and "
+              f"a scale of its own: {said}", file=sys.stderr)
     for w in report["warnings"][:5]:
         print(f"warning: {w['message']}", file=sys.stderr)
     if len(report["warnings"]) > 5:

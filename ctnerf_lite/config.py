@@ -282,6 +282,10 @@ class Config:
     """In the final verdict, when at least this share of the verified match sets was dropped as disagreeing with
     the poses (repetitive texture or a symmetric scene) and any frame failed, the frames re-registration placed at
     the end do not count as registered (:func:`ctnerf_lite.ctnerf.false_match_check`; 0 = never)."""
+    part_min_frames: int = 3
+    """A part that the final verdict split off the main reconstruction whole (joined to it only through frames that
+    failed, or not tied to its scale) is written as a model of its own, OUT/parts/<n>/transforms.json, when at least
+    this many of its frames pass the same checks as one reconstruction (its own axes and scale; 0 = never)."""
     verify_turn_deg: float = 10.0
     """In the final verdict, the reconstruction cannot be verified, and fails, when its poses with every step's
     direction of travel turned by this much (deg) would still pass the two-view check (fewer than twoview_run_share
@@ -421,6 +425,7 @@ RANGES = {
     "edge_max_sampson_px": (0, INF), "keyframe_min_deg": (0, 180), "keyframe_min_overlap": (0, 1),
     "keyframe_max_gap": (1, 1 << 16),
     "quality_min_matches": (0, 1 << 24), "link_min_matches": (0, 1 << 24), "false_match_share": (0, 1),
+    "part_min_frames": (0, 1 << 16),
     "quality_max_sampson_px": (0, INF),
     "mv_max_median_px": (0, INF), "twoview_max_ratio": (0, INF), "twoview_min_px": (0, INF),
     "twoview_run_share": (0, 1),

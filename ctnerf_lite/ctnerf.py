@@ -1153,8 +1153,9 @@ def scale_check(recs: list, c2w, Ks, pairs: dict, edges: list, min_tracks: int, 
         k = r["frame"]
         if r["registered"] and k not in main:
             j = main[-1] if k > main[-1] else main[0]  # the main stretch's end on k's side
-            r.update(registered=False, reason=f"not tied in scale to the main reconstruction (frames {_span(main)}): "
-                                              f"{why[j]}")
+            part = next(x for x in parts if k in x and x is not main)
+            r.update(registered=False, part=[x for x in part if x not in main],
+                     reason=f"not tied in scale to the main reconstruction (frames {_span(main)}): {why[j]}")
     return recs
 
 
@@ -1581,6 +1582,8 @@ class Result:
     quality: list  # per frame: matches, epipolar residuals, registered (bool), reason (see frame_quality)
     warnings: list = dc_field(default_factory=list)  # chain_warnings of the registered frames
     keyframes: list | None = None  # the training frames that joined the chain (None: every one; choose_keyframes)
+    parts: list = dc_field(default_factory=list)  # the other parts, each a model of its own axes and scale:
+    # [(frames [n], c2w [n,4,4])] (Optimiser.solve_parts)
 
     @property
     def registered(self) -> list:
@@ -2045,10 +2048,10 @@ def connected_check(recs: list, weak_below: int = 0, near: int = 3, link_max_px:
             why += (f" or by a lone link that the other links between the two parts contradict ({'; '.join(lone)}): "
                     f"on planar or repetitive texture one match set can fit a wrong relative pose as well as the "
                     f"true one") if lone else ""
-            r.update(registered=False, reason=f"not connected to the main reconstruction (frames {_span(main)}) by "
-                                              f"matches between registered frames: its part (frames "
-                                              f"{_span(part)}) was placed only through frames that failed their "
-                                              f"checks{why}")
+            r.update(registered=False, part=list(part),
+                     reason=f"not connected to the main reconstruction (frames {_span(main)}) by matches between "
+                            f"registered frames: its part (frames {_span(part)}) was placed only through frames that "
+                            f"failed their checks{why}")
     return recs
 
 
@@ -2169,6 +2172,39 @@ def judge_registration(c2w, Ks, sparse: dict, edges: list, frames: list, cfg, re
     if sum(r["registered"] for r in recs) == n_ok:
         return recs
     return connected_check(recs, cfg.link_min_matches, link_max_px=link_max_px(cfg), contest_px=link_contest_px(cfg))
+
+
+def other_parts(c2w, Ks, sparse: dict, edges: list, recs: list, cfg, rejected=(),
+                twoview_cache: dict | None = None) -> list:
+    """Beyond the main reconstruction, as incremental SfM writes several models: the parts the final verdict split
+    off whole (``part`` in their records: :func:`connected_check`, joined to the main part only through frames that
+    failed; :func:`scale_check`, not tied to its scale), each judged again as a reconstruction of its own by the
+    same checks (:func:`judge_registration` on its frames and the ``edges`` between them; what that splits off is
+    judged the same way).  A part's poses are the run's: consistent within it, but in axes and a scale of their
+    own, not the main part's (:meth:`Optimiser.solve_parts` solves each again on its own).
+    -> [sorted frame lists of at least cfg.part_min_frames frames], largest first (the earlier on a tie); [] with
+    cfg.part_min_frames 0."""
+    need, out = cfg.part_min_frames, []
+    if need <= 0:
+        return out
+    failed = {r["frame"] for r in recs if not r["registered"]}
+
+    def judge(frames: list, depth: int):
+        fs = set(frames)
+        sub = judge_registration(c2w, Ks, sparse, [e for e in edges if e[0] in fs and e[1] in fs], frames, cfg,
+                                 rejected, True, twoview_cache)
+        ok = sorted(r["frame"] for r in sub if r["registered"])
+        if len(ok) >= need:
+            out.append(ok)
+        for g in sorted({tuple(r["part"]) for r in sub if not r["registered"] and r.get("part")}):
+            if len(g) >= need and depth < 3:  # a part of the part
+                judge(list(g), depth + 1)
+
+    for g in sorted({tuple(sorted(r["part"])) for r in recs if not r["registered"] and r.get("part")}):
+        g = [k for k in g if k in failed]
+        if len(g) >= need:
+            judge(g, 0)
+    return sorted(out, key=lambda p: (-len(p), p[0]))
 
 
 def twoview_residual_px(q: torch.Tensor, p: torch.Tensor, K1: torch.Tensor, K2: torch.Tensor) -> float | None:
@@ -2357,6 +2393,12 @@ def parallax_check(recs: list, c2w, Ks, pairs: dict, turn_deg: float, ratio: flo
 REREGISTERED = "re-registered at the end"  # what :meth:`Optimiser.reregister` writes into a frame's init_info
 
 
+def false_matches_abound(n_rejected: int, n_edges: int, share: float) -> bool:
+    """Do false match sets abound?  At least ``share`` (> 0) of the verified match sets (``n_rejected`` dropped as
+    disagreeing with the poses, :meth:`Optimiser.prune_edges`, and ``n_edges`` kept) were dropped."""
+    return share > 0 and n_rejected > 0 and n_rejected >= share * (n_rejected + n_edges)
+
+
 def false_match_check(recs: list, n_edges: int, rejected, share: float, placed_late=(), weak_below: int = 0,
                       link_max_px: float = 0.0, contest_px: float = 0.0) -> list:
     """Re-registration's placements, where false match sets abound: when ``rejected`` (the verified match sets that
@@ -2378,7 +2420,7 @@ def false_match_check(recs: list, n_edges: int, rejected, share: float, placed_l
     failed = [r["frame"] for r in recs if not r["registered"]]
     placed_late = set(placed_late)
     late = [r["frame"] for r in recs if r["registered"] and r["frame"] in placed_late]
-    if share <= 0 or not failed or not late or not n_rej or n_rej < share * (n_rej + n_edges):
+    if not failed or not late or not false_matches_abound(n_rej, n_edges, share):
         return recs
     why = (f"placed at the end by re-registration in a scene where {n_rej} of {n_rej + n_edges} verified match sets "
            f"({100 * n_rej / (n_rej + n_edges):.0f} %) disagree with the poses (repetitive texture or a symmetric "
@@ -2390,10 +2432,11 @@ def false_match_check(recs: list, n_edges: int, rejected, share: float, placed_l
     return connected_check(recs, weak_below, link_max_px=link_max_px, contest_px=contest_px)
 
 
-def quality_from_state(state: dict, Ks, cfg) -> list:
+def quality_from_state(state: dict, Ks, cfg, with_parts: bool = False):
     """:meth:`Optimiser.quality` of a checkpoint (``Optimiser.state_dict()``): judge a finished or stopped run again
     with the current checks and ``cfg``'s thresholds.  Ks [N,3,3] (numpy or tensor).  Every processed frame
-    (training and held-out) is judged; the deferred ones are listed as never registered."""
+    (training and held-out) is judged; the deferred ones are listed as never registered.  -> the records, and
+    with ``with_parts`` also the other parts (:func:`other_parts`): (records, parts)."""
     P = state["poses"]
     c2w = compose_update(P["base"], P["xi"]).detach()
     Ks = torch.as_tensor(np.asarray(Ks), dtype=c2w.dtype)
@@ -2408,9 +2451,14 @@ def quality_from_state(state: dict, Ks, cfg) -> list:
     recs += [{"frame": int(k), "matches": 0, "edges": [], "registered": False,
               "reason": f"deferred and never registered: {why}"} for k, why in state.get("deferred", {}).items()]
     late = {k for k, v in state.get("init_info", {}).items() if REREGISTERED in (v or "")}
-    recs = false_match_check(recs, len(state["edges"]), state.get("rejected", {}), cfg.false_match_share, late,
+    rejected = state.get("rejected", {})
+    recs = false_match_check(recs, len(state["edges"]), rejected, cfg.false_match_share, late,
                              cfg.link_min_matches, link_max_px(cfg), link_contest_px(cfg))
-    return sorted(recs, key=lambda r: r["frame"])
+    recs = sorted(recs, key=lambda r: r["frame"])
+    if not with_parts:
+        return recs
+    abound = false_matches_abound(len(rejected), len(state["edges"]), cfg.false_match_share)
+    return recs, ([] if abound else other_parts(c2w, Ks, sparse, edges, recs, cfg, rejected))
 
 
 @dataclass
@@ -2519,6 +2567,7 @@ class Optimiser:
         self.log: list = []
         self.stage_count = 0
         self.finished = False
+        self.parts: list | None = None  # the other parts (solve_parts; None until the run finished)
 
     # ------------------------------------------------------------------ correspondences
     def pair(self, i: int, j: int):
@@ -3505,7 +3554,92 @@ class Optimiser:
             self.register_and_polish()
         for i in self.test:  # test-time pose optimisation against the final field
             self.pose_test_frame(i, alpha=None)
+        self.solve_parts()
         self.finished = True
+
+    def solve_parts(self):
+        """Beyond the paper, as incremental SfM writes several models: the parts the final verdict split off whole
+        (:func:`other_parts`), each solved by the final BA on its own frames and the tracks between them
+        (:meth:`lm_ba`; in the run its frames were also pulled by links to the main part, which disagree, since
+        the two do not share axes) and judged again on those poses, kept with at least cfg.part_min_frames frames
+        that pass; the solve runs on a copy: every pose of the run, and so the main part's verdict, stays as it
+        was.  Where false match sets abound (cfg.false_match_share, as :func:`false_match_check` reckons) no split
+        part is kept: on synth_repetitive at seed 1104 a part of 12 frames passed every check of its own with two
+        frames 9-13 deg off, pulled by loop links to frames outside it.  Then the stretches the chain never reached
+        are run again on their own (:meth:`rerun`).  -> self.parts [{"frames", "c2w" [n,4,4], "kind"}], largest
+        first."""
+        self.parts, cfg = [], self.cfg
+        if cfg.part_min_frames <= 0 or not self.uses_correspondences:
+            return
+        q, edges = self.quality(final=True), self.edges + self.test_edges
+        abound = false_matches_abound(len(self.rejected), len(self.edges), cfg.false_match_share)
+        found = [] if abound else other_parts(self.poses().detach(), self.Ks, self.sparse_pairs(), edges, q, cfg,
+                                              self.rejected, self.twoview_cache)
+        P0 = self.poses().detach().clone()
+        for frames in found:
+            if self.uses_correspondences and cfg.tracks and cfg.polish_iters > 0:
+                self.lm_ba(frames, "part")
+            P = self.poses().detach().clone()
+            for k in frames:
+                self.poses.set(k, P0[k])
+            fs = set(frames)
+            sub = judge_registration(P, self.Ks, self.sparse_pairs(), [e for e in edges if e[0] in fs and e[1] in fs],
+                                     frames, cfg, self.rejected, True, self.twoview_cache)
+            ok = sorted(r["frame"] for r in sub if r["registered"])
+            if len(ok) >= cfg.part_min_frames:
+                self.parts.append({"frames": ok, "c2w": P[ok].clone(), "kind": "split"})
+        if found:
+            self.update_tracks(self.active)
+        for block in self.unreached_runs():
+            self.parts += self.rerun(block)
+        self.parts.sort(key=lambda p: (-len(p["frames"]), p["frames"][0]))
+
+    def unreached_runs(self) -> list:
+        """The stretches of the sequence the chain never reached: runs of consecutive training frames that were
+        deferred and never registered (no pose at all), at least max(cfg.part_min_frames, cfg.n_init + 1) long.
+        -> [[frame, ...]]."""
+        need, out, cur = max(self.cfg.part_min_frames, self.cfg.n_init + 1), [], []
+        for k in self.train + [None]:
+            if k is not None and k in self.deferred:
+                cur.append(k)
+                continue
+            if len(cur) >= need:
+                out.append(cur)
+            cur = []
+        return out
+
+    def rerun(self, block: list) -> list:
+        """Beyond the paper: a stretch the chain never reached (:meth:`unreached_runs`; after a break no later
+        frame matched a posed one) run again as a sequence of its own, the whole method from its own first frames
+        with a field of its own (its own stretches unreached stay so).  Measured on synth_blurvideo: the chain
+        broke where a smeared frame met a wide step, and every frame after it was deferred for want of matches
+        to the posed frames, while the frames after the break match each other.  -> [] or one part {"frames",
+        "c2w" [n,4,4] its own axes and scale, "kind": "rerun"} when at least cfg.part_min_frames of its frames
+        pass its own final verdict and the run did not fail as a whole (:func:`too_few_registered`)."""
+        t0, cfg = time.perf_counter(), self.cfg
+
+        def mapped(f):
+            return lambda i, j: f(block[i], block[j])
+
+        o = make_optimiser(self.images[block].cpu().numpy(), self.Ks_np[block],
+                           cfg.replace(part_min_frames=0, test_every=0), mapped(self.matcher),
+                           gt_depth=None if self.gt_depth is None else self.gt_depth[block],
+                           names=None if self.names is None else [self.names[k] for k in block],
+                           dense_matcher=mapped(self.dense_matcher), judge_matcher=mapped(self.judge_matcher))
+        o.fit()
+        res = o.result()
+        reg = res.registered
+        kept = len(reg) >= cfg.part_min_frames and not too_few_registered(len(reg), len(block), cfg.n_init)
+        entry = {"frame": block[-1], "stage": "rerun", "iterations": sum(e.get("iterations", 0) for e in o.log),
+                 "photo": float("nan"), "reproj": float("nan"), "frames": [block[0], block[-1]],
+                 "registered": len(reg), "kept": kept, "seconds": round(time.perf_counter() - t0, 2)}
+        self.log.append(entry)
+        self.stage_count += 1
+        if self.callback:
+            self.callback(entry, self)
+        if not kept:
+            return []
+        return [{"frames": [block[k] for k in reg], "c2w": torch.as_tensor(res.c2w[reg]), "kind": "rerun"}]
 
     def register_and_polish(self) -> list:
         """The end of the schedule beyond the paper: :meth:`reregister` (with cfg.reregister), then the final BA
@@ -3769,7 +3903,7 @@ class Optimiser:
                 "finished": self.finished, "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
                 "bounds": (self.box.center, self.box.radius, self.near, self.far), "box_spacing": self.box.spacing,
                 "box_contract": self.box.contract,
-                "init_info": self.init_info, "keyframes": self.keyframes,
+                "init_info": self.init_info, "keyframes": self.keyframes, "parts": self.parts,
                 "config": self.cfg.to_dict()}
 
     def load_state_dict(self, s: dict):
@@ -3786,6 +3920,7 @@ class Optimiser:
         self.finished = s["finished"]
         self.init_info = dict(s.get("init_info", {}))
         self.keyframes = s.get("keyframes")  # (checkpoints before keyframes: every frame was one)
+        self.parts = s.get("parts")  # (None: a checkpoint from before the parts were solved)
         if "bounds" in s:  # (checkpoints before auto bounds keep the configured ones)
             c, r, self.near, self.far = s["bounds"]
             spacing = s.get("box_spacing", self.spacing(self.init_info.get("bounds", "").startswith("object")))
@@ -3840,9 +3975,10 @@ class Optimiser:
                               names=self.names, centre_sd=csd, max_centre_sd=self.cfg.warn_max_centre_sd)
         fw = field_warning(self.log, self.cfg.warn_field_ratio)
         warn += [fw] if fw else []
+        parts = [(list(p["frames"]), exact_rotations(_np64(p["c2w"]))) for p in self.parts or []]
         return Result(c2w, self.field, self.log, list(self.train),
                       list(self.test), self.box, self.near, self.far, self.cfg,
-                      [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], q, warn, self.keyframes)
+                      [(a, b, len(self.pair(a, b)[0])) for a, b in self.edges], q, warn, self.keyframes, parts)
 
 
 # ------------------------------------------------------------------ the baselines, in the same harness
@@ -3910,6 +4046,8 @@ def run(images, K, cfg, matcher, *, resume_state: dict | None = None, checkpoint
     if resume_state is not None:
         opt.load_state_dict(resume_state)
     if opt.finished:
+        if opt.parts is None:  # finished before the other parts were solved: solve them now
+            opt.solve_parts()
         return opt.result()
     from tqdm.auto import tqdm
 

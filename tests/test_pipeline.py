@@ -894,6 +894,57 @@ def test_unregistrable_frame_is_reported_and_left_out(orbit96, tmp_path, capsys)
     assert tj["ctnerf"]["unregistered"] == ["frame_00005"]
 
 
+def test_a_stretch_the_chain_never_reaches_is_reconstructed_as_a_part_of_its_own(orbit96, tmp_path, capsys):
+    """A cut in the sequence: frames 0-6 of one room, then 7-13 of another.  Frames 7-13 match no posed frame, so
+    each is deferred and never registered; after the run they are run again as a sequence of their own and come
+    back as a second model, parts/1/transforms.json, within 1 deg of their truth (aligned on themselves: its axes
+    and scale are its own).  transforms.json holds frames 0-6 alone, report.json lists the part, stderr says so,
+    and part_min_frames=0 writes none (and removes an earlier run's)."""
+    from ctnerf_lite.cli import main
+    from data_tools.writers import save_transforms
+
+    imgs, _, K, c2w = orbit96
+    other, _, K2, c2w2 = make_scene("orbit", 30, (96, 72), seed=5)
+    assert np.allclose(K, K2)
+    images, poses = np.concatenate([imgs[:7], other[:7]]), np.concatenate([c2w[:7], c2w2[:7]])
+    data = tmp_path / "data"
+    (data / "images").mkdir(parents=True)
+    import cv2
+
+    names = [f"frame_{k:05d}" for k in range(14)]
+    for name, im in zip(names, images):
+        cv2.imwrite(str(data / "images" / f"{name}.png"), np.round(im[..., ::-1] * 255).astype(np.uint8))
+    save_transforms(data / "transforms.json", names, K, poses, (96, 72))
+    import shutil
+
+    out = tmp_path / "out"
+    assert main(["run", str(data), "--out", str(out), "--preset", "smoke"]) == 0
+    err = capsys.readouterr().err
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["registered"] == 7 and [u["frame"] for u in rep["unregistered"]] == list(range(7, 14))
+    assert all(u["reason"].startswith("deferred and never registered") for u in rep["unregistered"])
+    assert rep["parts"] == [{"part": 1, "file": "parts/1/transforms.json", "frames": names[7:],
+                             "frame_index": list(range(7, 14))}], rep["parts"]
+    assert "reconstructed in 2 parts" in err and "[7..13] (7)" in err and "parts/1/transforms.json" in err, err
+    for src, dst in ((out / "transforms.json", "main.json"), (out / "parts" / "1" / "transforms.json", "part.json")):
+        shutil.copy(src, data / dst)  # file_path as in the input: each reads back from beside the images
+    assert load_scene(data / "main.json").names == names[:7]
+    part = load_scene(data / "part.json")
+    assert part.names == names[7:] and part.images.shape == (7, 72, 96, 3)
+    assert pose_errors(part.c2w, c2w2[:7])["rot_mean"] <= 1.0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["parts"][0]["frames"] == list(range(7, 14)) and m["parts"][0]["rot_mean_deg"] <= 1.0, m["parts"]
+    assert m["rot_mean_deg"] <= 1.0  # the main part is unaffected
+    log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [(e["frames"], e["registered"], e["kept"]) for e in log if e["stage"] == "rerun"] == [([7, 13], 7, True)]
+    out2 = tmp_path / "out2"
+    shutil.copytree(out, out2)
+    (out2 / "checkpoint.pt").unlink()
+    tiny = [f"--set={k}={v}" for k, v in TINY.items()]  # what is written is the point here, not the poses
+    assert main(["run", str(data), "--out", str(out2), "--preset", "smoke", "--set=part_min_frames=0", *tiny]) == 0
+    assert json.loads((out2 / "report.json").read_text())["parts"] == [] and not (out2 / "parts").exists()
+
+
 def test_failed_reconstruction_exits_non_zero(tmp_path, capsys):
     """Most frames unregistrable (black): the run says the reconstruction failed and exits 1."""
     from ctnerf_lite.cli import main
@@ -1034,6 +1085,43 @@ def test_parts_joined_only_through_a_failed_frame_are_not_one_reconstruction():
     assert [k for k in r if r[k]["registered"]] == [0, 1, 2, 3] and "[6..9] (4)" in r[6]["reason"]
     recs = [{"frame": k, "registered": True, "edges": [k ^ 1]} for k in range(4)]  # 0-1 and 2-3: a tie
     assert [r["frame"] for r in connected_check(recs) if r["registered"]] == [0, 1]
+
+
+def test_a_part_split_off_whole_is_judged_as_a_reconstruction_of_its_own():
+    """Exact chain of 10 cameras (edges i-1, i-2), frame 5 3 deg off and the bridge 4-6 taken away, and frames 6-9
+    moved together by a similarity (turned 40 deg, scaled 2.5x, shifted): their matches among themselves still
+    agree with their poses, so they pass every check of their own and come back as one other part, while the main
+    verdict is the same as without them.  A frame of the part tilted 3 deg on its own breaks it into pieces below
+    cfg.part_min_frames (3): none is kept; part_min_frames 0 keeps none at all."""
+    from ctnerf_lite.config import get_config
+    from ctnerf_lite.ctnerf import judge_registration, other_parts
+
+    n = 10
+    edges = [(i, j) for i in range(n) for j in (i + 1, i + 2) if j < n and (i, j) != (4, 6)]
+    K, c2w, pairs = _exact_chain(edges, n)
+    est = c2w.copy()
+    est[5, :3, :3] = cv2_rodrigues([np.radians(3.0), 0, 0])
+    S = np.eye(4)
+    S[:3, :3], S[:3, 3] = cv2_rodrigues([0.2, np.radians(40.0), -0.1]), [3.0, -1.0, 2.0]
+    for k in range(6, n):  # the part in axes and a scale of its own: x -> 2.5 R x + t
+        est[k] = S @ est[k]
+        est[k, :3, 3] = 2.5 * est[k, :3, 3] + (1 - 2.5) * S[:3, 3]
+    Ks = torch.as_tensor(np.repeat(K[None], n, 0), dtype=torch.float32)
+    cfg = get_config("lite", mv_check=False, verify_turn_deg=0)
+    assert cfg.part_min_frames == 3
+
+    def parts(P, **kw):
+        recs = judge_registration(P, Ks, pairs, edges, list(range(n)), cfg)
+        return recs, other_parts(P, Ks, pairs, edges, recs, cfg.replace(**kw))
+
+    recs, found = parts(torch.as_tensor(est, dtype=torch.float32))
+    assert [r["frame"] for r in recs if r["registered"]] == [0, 1, 2, 3, 4]
+    assert all(recs[k]["part"] == [6, 7, 8, 9] for k in range(6, n)) and "part" not in recs[5]
+    assert found == [[6, 7, 8, 9]]
+    tilted = est.copy()
+    tilted[8, :3, :3] = tilted[8, :3, :3] @ cv2_rodrigues([np.radians(3.0), 0, 0])
+    assert parts(torch.as_tensor(tilted, dtype=torch.float32))[1] == []
+    assert parts(torch.as_tensor(est, dtype=torch.float32), part_min_frames=0)[1] == []
 
 
 def test_the_final_verdict_alone_splits_parts_tied_by_a_far_weak_link():

@@ -497,9 +497,10 @@ def cmd_run(a) -> int:
         from ctnerf_lite.ctnerf import _span
 
         said = "; ".join(f"frames {_span(p['frame_index'])} -> {out / p['file']}" for p in report["parts"])
-        print(f"warning: the sequence was reconstructed in {len(report['parts']) + 1} parts that no verified match "
-              f"ties together: transforms.json holds the main one; the other {len(report['parts'])}, each in axes and "
-              f"a scale of its own: {said}", file=sys.stderr)
+        n_parts = len(report["parts"])
+        print(f"warning: the sequence was reconstructed in {n_parts + 1} parts that no link passing the checks ties "
+              f"together: transforms.json holds the main one; the other{' ' + str(n_parts) if n_parts > 1 else ''}, "
+              f"{'each ' if n_parts > 1 else ''}in axes and a scale of its own: {said}", file=sys.stderr)
     for w in report["warnings"][:5]:
         print(f"warning: {w['message']}", file=sys.stderr)
     if len(report["warnings"]) > 5:

@@ -1089,7 +1089,7 @@ def test_parts_joined_only_through_a_failed_frame_are_not_one_reconstruction():
 
 def test_a_part_split_off_whole_is_judged_as_a_reconstruction_of_its_own():
     """Exact chain of 10 cameras (edges i-1, i-2), frame 5 3 deg off and the bridge 4-6 taken away, and frames 6-9
-    moved together by a similarity (turned 40 deg, scaled 2.5x, shifted): their matches among themselves still
+    moved together by a similarity (turned 42 deg, scaled 2.5x, shifted): their matches among themselves still
     agree with their poses, so they pass every check of their own and come back as one other part, while the main
     verdict is the same as without them.  A frame of the part tilted 3 deg on its own breaks it into pieces below
     cfg.part_min_frames (3): none is kept; part_min_frames 0 keeps none at all."""

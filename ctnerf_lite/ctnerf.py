@@ -3577,7 +3577,7 @@ class Optimiser:
                                               self.rejected, self.twoview_cache)
         P0 = self.poses().detach().clone()
         for frames in found:
-            if self.uses_correspondences and cfg.tracks and cfg.polish_iters > 0:
+            if cfg.tracks and cfg.polish_iters > 0:  # (solve_parts returned already without correspondences)
                 self.lm_ba(frames, "part")
             P = self.poses().detach().clone()
             for k in frames:

@@ -3565,9 +3565,9 @@ class Optimiser:
         that pass; the solve runs on a copy: every pose of the run, and so the main part's verdict, stays as it
         was.  Where false match sets abound (cfg.false_match_share, as :func:`false_match_check` reckons) no split
         part is kept: on synth_repetitive at seed 1104 a part of 12 frames passed every check of its own with two
-        frames 9-13 deg off, pulled by loop links to frames outside it.  Then the stretches the chain never reached
-        are run again on their own (:meth:`rerun`).  -> self.parts [{"frames", "c2w" [n,4,4], "kind"}], largest
-        first."""
+        frames 9-13 deg off, pulled by loop links to frames outside it.  Then the stretches no model holds are run
+        again on their own (:meth:`rerun_stretches`, :meth:`rerun`).  -> self.parts [{"frames", "c2w" [n,4,4],
+        "kind"}], largest first."""
         self.parts, cfg = [], self.cfg
         if cfg.part_min_frames <= 0 or not self.uses_correspondences:
             return
@@ -3590,32 +3590,43 @@ class Optimiser:
                 self.parts.append({"frames": ok, "c2w": P[ok].clone(), "kind": "split"})
         if found:
             self.update_tracks(self.active)
-        for block in self.unreached_runs():
+        taken = {k for p in self.parts for k in p["frames"]}
+        for block in self.rerun_stretches(q, taken, abound):
             self.parts += self.rerun(block)
         self.parts.sort(key=lambda p: (-len(p["frames"]), p["frames"][0]))
 
-    def unreached_runs(self) -> list:
-        """The stretches of the sequence the chain never reached: runs of consecutive training frames that were
-        deferred and never registered (no pose at all), at least max(cfg.part_min_frames, cfg.n_init + 1) long.
-        -> [[frame, ...]]."""
-        need, out, cur = max(self.cfg.part_min_frames, self.cfg.n_init + 1), [], []
+    def rerun_stretches(self, q: list, taken: set, abound: bool) -> list:
+        """The stretches of the sequence no model holds, to run again on their own (:meth:`rerun`): runs of
+        consecutive training frames that failed the final verdict ``q`` and are in no part already kept
+        (``taken``), cut at each posed frame with fewer verified matches than a registration needs
+        (cfg.quality_min_matches: whatever its pose, the chain breaks there), at least max(cfg.part_min_frames,
+        cfg.n_init + 1) long.  A stretch the chain never reached (deferred frames only, no pose) is always run
+        again; one it posed and got wrong only where false match sets do not abound (``abound``, as for the split
+        parts) and when it is not every training frame (that is the run itself, from the same start).  Measured
+        on held-out synth_blurvideo at seed 1316: the chain went wrong from its start, frames 3-5 smeared with
+        15-16 matches a link, and none of 30 passed (COLMAP: 5 at 0.58 deg); frames 6-29 run on their own
+        register 17 at 0.40 deg.  -> [[frame, ...]]."""
+        cfg = self.cfg
+        need, rec, out, cur = max(cfg.part_min_frames, cfg.n_init + 1), {r["frame"]: r for r in q}, [], []
         for k in self.train + [None]:
-            if k is not None and k in self.deferred:
-                cur.append(k)
-                continue
-            if len(cur) >= need:
+            r = rec.get(k, {})
+            if k is not None and k not in taken and not r.get("registered", False):
+                if k in self.deferred or r.get("matches", 0) >= cfg.quality_min_matches:
+                    cur.append(k)
+                    continue
+            if len(cur) >= need and cur != self.train and (not abound or all(f in self.deferred for f in cur)):
                 out.append(cur)
             cur = []
         return out
 
     def rerun(self, block: list) -> list:
-        """Beyond the paper: a stretch the chain never reached (:meth:`unreached_runs`; after a break no later
-        frame matched a posed one) run again as a sequence of its own, the whole method from its own first frames
-        with a field of its own (its own stretches unreached stay so).  Measured on synth_blurvideo: the chain
-        broke where a smeared frame met a wide step, and every frame after it was deferred for want of matches
-        to the posed frames, while the frames after the break match each other.  -> [] or one part {"frames",
-        "c2w" [n,4,4] its own axes and scale, "kind": "rerun"} when at least cfg.part_min_frames of its frames
-        pass its own final verdict and the run did not fail as a whole (:func:`too_few_registered`)."""
+        """Beyond the paper: a stretch no model holds (:meth:`rerun_stretches`) run again as a sequence of its
+        own, the whole method from its own first frames with a field of its own (its own stretches stay as they
+        end).  Measured on synth_blurvideo: the chain broke where a smeared frame met a wide step, and every frame
+        after it was deferred for want of matches to the posed frames, while the frames after the break match
+        each other.  -> [] or one part {"frames", "c2w" [n,4,4] its own axes and scale, "kind": "rerun"} when at
+        least cfg.part_min_frames of its frames pass its own final verdict and the run did not fail as a whole
+        (:func:`too_few_registered`)."""
         t0, cfg = time.perf_counter(), self.cfg
 
         def mapped(f):

@@ -10,6 +10,7 @@ from conftest import made_once
 
 from ctnerf_lite.config import get_config
 from ctnerf_lite.ctnerf import (
+    Optimiser,
     SceneBox,
     centre_given_rotation,
     compose_update,
@@ -943,6 +944,41 @@ def test_a_stretch_the_chain_never_reaches_is_reconstructed_as_a_part_of_its_own
     tiny = [f"--set={k}={v}" for k, v in TINY.items()]  # what is written is the point here, not the poses
     assert main(["run", str(data), "--out", str(out2), "--preset", "smoke", "--set=part_min_frames=0", *tiny]) == 0
     assert json.loads((out2 / "report.json").read_text())["parts"] == [] and not (out2 / "parts").exists()
+
+
+def test_the_stretches_run_again_are_those_no_model_holds_cut_where_a_frame_cannot_register():
+    """Optimiser.rerun_stretches on a 20-frame verdict (n_init 3: a stretch needs 4 frames).  Frames 0-1 pass, 2-8
+    failed with their poses but frame 4 has too few matches to register whatever its pose: the stretch is cut
+    there and 2-3 are too short, 5-8 runs.  Frames 9-11 are a part already kept; 12-16 were never reached
+    (deferred); 17-19 pass.  Where false match sets abound only the never-reached stretch runs; a verdict that
+    failed every frame runs nothing (that is the run itself, from the same start), nor does one cut at each
+    weak frame into stretches too short."""
+    from types import SimpleNamespace
+
+    cfg = get_config("smoke")
+    need = cfg.quality_min_matches
+    rec = [{"frame": k, "registered": k in (0, 1, 17, 18, 19), "matches": need - 1 if k == 4 else need}
+           for k in range(20)]
+    for r in rec[12:17]:
+        r["matches"] = 0  # a deferred frame's record counts its matches to the posed frames
+    o = SimpleNamespace(cfg=cfg, train=list(range(20)), deferred={k: "no matches" for k in range(12, 17)})
+    taken = {9, 10, 11}
+
+    def stretches(q, abound=False, taken=taken):
+        return Optimiser.rerun_stretches(o, q, taken, abound)
+
+    assert stretches(rec) == [[5, 6, 7, 8], [12, 13, 14, 15, 16]]
+    assert stretches(rec, abound=True) == [[12, 13, 14, 15, 16]]
+    assert stretches(rec, taken=set()) == [[5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16]]
+    o.deferred = {}
+    failed = [dict(r, registered=False, matches=need) for r in rec]
+    assert stretches(failed, taken=set()) == []
+    weak = [dict(r, matches=need - 1 if r["frame"] % 4 == 0 else need) for r in failed]
+    assert stretches(weak, taken=set()) == []
+    late = weak[:15] + [dict(r, matches=need) for r in weak[15:]]  # frame 16 no longer weak
+    assert stretches(late, taken=set()) == [[13, 14, 15, 16, 17, 18, 19]]
+    assert Optimiser.rerun_stretches(SimpleNamespace(cfg=cfg.replace(part_min_frames=8), train=o.train, deferred={}),
+                                     rec, taken, False) == []
 
 
 def test_failed_reconstruction_exits_non_zero(tmp_path, capsys):

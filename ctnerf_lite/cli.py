@@ -506,8 +506,16 @@ def cmd_run(a) -> int:
     if len(report["warnings"]) > 5:
         print(f"warning: {len(report['warnings']) - 5} more warnings in {out / 'report.json'}", file=sys.stderr)
     if too_few_registered(k, n, cfg.n_init):
+        big = max(report["parts"], key=lambda p: len(p["frames"]), default=None)
+        if big is not None and len(big["frames"]) > k:  # a model of more frames: say where it is
+            from ctnerf_lite.ctnerf import _span
+
+            more = (f"; its largest model is another part, frames {_span(big['frame_index'])} in axes and a scale of "
+                    f"their own: {out / big['file']}")
+        else:
+            more = ""
         print(f"ctnerf-lite: error: {out}: the reconstruction failed: only {k} of {n} frames passed the "
-              f"registration check (report.json lists why)", file=sys.stderr)
+              f"registration check (report.json lists why){more}", file=sys.stderr)
         return 1
     return 0
 

@@ -895,6 +895,25 @@ def test_unregistrable_frame_is_reported_and_left_out(orbit96, tmp_path, capsys)
     assert tj["ctnerf"]["unregistered"] == ["frame_00005"]
 
 
+def _cut_sequence(data, orbit96, n_a: int, n_b: int):
+    """A cut in a sequence, written to ``data``: frames 0..n_a-1 of one room, then n_b of another.  -> (names,
+    the second room's poses [n_b,4,4])."""
+    from data_tools.writers import save_transforms
+
+    imgs, _, K, c2w = orbit96
+    other, _, K2, c2w2 = make_scene("orbit", 30, (96, 72), seed=5)
+    assert np.allclose(K, K2)
+    images, poses = np.concatenate([imgs[:n_a], other[:n_b]]), np.concatenate([c2w[:n_a], c2w2[:n_b]])
+    (data / "images").mkdir(parents=True)
+    import cv2
+
+    names = [f"frame_{k:05d}" for k in range(n_a + n_b)]
+    for name, im in zip(names, images):
+        cv2.imwrite(str(data / "images" / f"{name}.png"), np.round(im[..., ::-1] * 255).astype(np.uint8))
+    save_transforms(data / "transforms.json", names, K, poses, (96, 72))
+    return names, c2w2[:n_b]
+
+
 def test_a_stretch_the_chain_never_reaches_is_reconstructed_as_a_part_of_its_own(orbit96, tmp_path, capsys):
     """A cut in the sequence: frames 0-6 of one room, then 7-13 of another.  Frames 7-13 match no posed frame, so
     each is deferred and never registered; after the run they are run again as a sequence of their own and come
@@ -902,20 +921,9 @@ def test_a_stretch_the_chain_never_reaches_is_reconstructed_as_a_part_of_its_own
     and scale are its own).  transforms.json holds frames 0-6 alone, report.json lists the part, stderr says so,
     and part_min_frames=0 writes none (and removes an earlier run's)."""
     from ctnerf_lite.cli import main
-    from data_tools.writers import save_transforms
 
-    imgs, _, K, c2w = orbit96
-    other, _, K2, c2w2 = make_scene("orbit", 30, (96, 72), seed=5)
-    assert np.allclose(K, K2)
-    images, poses = np.concatenate([imgs[:7], other[:7]]), np.concatenate([c2w[:7], c2w2[:7]])
     data = tmp_path / "data"
-    (data / "images").mkdir(parents=True)
-    import cv2
-
-    names = [f"frame_{k:05d}" for k in range(14)]
-    for name, im in zip(names, images):
-        cv2.imwrite(str(data / "images" / f"{name}.png"), np.round(im[..., ::-1] * 255).astype(np.uint8))
-    save_transforms(data / "transforms.json", names, K, poses, (96, 72))
+    names, c2w2 = _cut_sequence(data, orbit96, 7, 7)
     import shutil
 
     out = tmp_path / "out"
@@ -932,7 +940,7 @@ def test_a_stretch_the_chain_never_reaches_is_reconstructed_as_a_part_of_its_own
     assert load_scene(data / "main.json").names == names[:7]
     part = load_scene(data / "part.json")
     assert part.names == names[7:] and part.images.shape == (7, 72, 96, 3)
-    assert pose_errors(part.c2w, c2w2[:7])["rot_mean"] <= 1.0
+    assert pose_errors(part.c2w, c2w2)["rot_mean"] <= 1.0
     m = json.loads((out / "metrics.json").read_text())
     assert m["parts"][0]["frames"] == list(range(7, 14)) and m["parts"][0]["rot_mean_deg"] <= 1.0, m["parts"]
     assert m["rot_mean_deg"] <= 1.0  # the main part is unaffected
@@ -944,6 +952,25 @@ def test_a_stretch_the_chain_never_reaches_is_reconstructed_as_a_part_of_its_own
     tiny = [f"--set={k}={v}" for k, v in TINY.items()]  # what is written is the point here, not the poses
     assert main(["run", str(data), "--out", str(out2), "--preset", "smoke", "--set=part_min_frames=0", *tiny]) == 0
     assert json.loads((out2 / "report.json").read_text())["parts"] == [] and not (out2 / "parts").exists()
+
+
+def test_a_run_that_failed_names_its_largest_model_when_another_part_holds_more_frames(orbit96, tmp_path, capsys):
+    """The cut after 4 frames of one room, then 7 of another: the main model (frames 0-3) holds too few of the 11
+    frames, so the run fails (exit 1), and its error line names the other part, the larger model (frames 4-10),
+    and where it was written."""
+    from ctnerf_lite.cli import main
+
+    data = tmp_path / "data"
+    _cut_sequence(data, orbit96, 4, 7)
+    out = tmp_path / "out"
+    assert main(["run", str(data), "--out", str(out), "--preset", "smoke"]) == 1
+    err = capsys.readouterr().err.splitlines()
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["registered"] == 4 and [p["frame_index"] for p in rep["parts"]] == [list(range(4, 11))], rep["parts"]
+    line = [x for x in err if x.startswith("ctnerf-lite: error:")]
+    assert len(line) == 1 and "only 4 of 11 frames passed" in line[0], err
+    assert f"its largest model is another part, frames [4..10] (7) in axes and a scale of their own: " \
+           f"{out / 'parts/1/transforms.json'}" in line[0], line
 
 
 def test_the_stretches_run_again_are_those_no_model_holds_cut_where_a_frame_cannot_register():

@@ -186,6 +186,11 @@ class Config:
     polish_restart_gain: float = 0.001
     """... and keep the second solution only when its cost is lower by more than this share (near-equal minima: the
     first stays)."""
+    polish_restart_min_share: float = 0.95
+    """... and only when the observations valid under both solutions, on which the two costs are compared, are at
+    least this share of those valid under the first: a basin that loses tracks fits fewer of them, not better (held-
+    out synth_blurvideo at seed 1316: a second solution 143 deg from the first kept 8 % of its observations, was
+    8 % cheaper on those, and every frame failed after it)."""
     polish_field_iters: int = 100
     """Field-only iterations after that polish (poses frozen), so that renders follow the polished poses."""
     match_upsample_below: int = 480
@@ -415,6 +420,7 @@ RANGES = {
     "polish_rounds": (1, 1 << 10), "polish_tol_deg": (0, INF), "polish_still_deg": (0, INF),
     "polish_still_steps": (1, 1 << 20), "polish_max_sampson_px": (0, INF),
     "polish_huber_sigma": (1e-3, INF), "polish_restart_deg": (1e-3, 180), "polish_restart_gain": (0, 1),
+    "polish_restart_min_share": (0, 1),
     "polish_inlier_sigma": (1e-3, INF),
     "reregister_min_inliers": (4, 1 << 30), "reregister_passes": (1, 1 << 10),
     "reregister_iters": (1, 1 << 20), "reregister_rounds": (1, 1 << 10),

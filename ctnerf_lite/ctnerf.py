@@ -3786,10 +3786,11 @@ class Optimiser:
         px: 2.83 deg from the averaged start as it is, 1.23 deg and a 1.7 % lower cost with the centres solved
         first; the first solution 1.88 deg).  The two solutions are compared by :func:`track_cost` on the same
         observations with the same thresholds as the BA's (inliers within cfg.polish_inlier_sigma, Huber at
-        cfg.polish_huber_sigma times the tracks' noise under the first), and the second kept only when lower by more
-        than cfg.polish_restart_gain (between near-equal minima 1 deg apart, synth_dark's, the lower by 0.006 % was
-        the worse; with the centres' round two development cases keep the second, 0.5-0.6 % cheaper, the other 20
-        the first).  -> what was compared (the log entry's ``restart``)."""
+        cfg.polish_huber_sigma times the tracks' noise under the first), and the second kept only when those are at
+        least cfg.polish_restart_min_share of the first's and its cost is lower by more than cfg.polish_restart_gain
+        (between near-equal minima 1 deg apart, synth_dark's, the lower by 0.006 % was the worse; with the centres'
+        round two development cases keep the second, 0.5-0.6 % cheaper, the other 20 the first).  -> what was
+        compared (the log entry's ``restart``)."""
         cfg, T, Ks = self.cfg, self.edge_tracks(), self.Ks.cpu()
         P1 = self.poses().detach().clone()
         sigma = track_noise_px(T, P1, Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
@@ -3808,7 +3809,8 @@ class Optimiser:
         both = use1 & use2  # the same observations for both: those of tracks valid under both pose sets
         c1 = track_cost(T, P1.cpu(), Ks, frames, delta, obs=both, points=pts1)[0]
         c2 = track_cost(T, P2.cpu(), Ks, frames, delta, obs=both, points=pts2)[0]
-        keep = c2 < c1 * (1.0 - cfg.polish_restart_gain)  # near-equal minima: the chain's own stays
+        share = float(both.sum()) / max(int(use1.sum()), 1)  # of the first's observations, those compared
+        keep = c2 < c1 * (1.0 - cfg.polish_restart_gain) and share >= cfg.polish_restart_min_share
         if not keep:
             for k in frames:
                 self.poses.set(k, P1[k])
@@ -3820,7 +3822,8 @@ class Optimiser:
             first["centre_sd"] = [[k, v["rel_centre_sd"]] for k, v in sd.items() if "rel_centre_sd" in v]
         moved = rotation_error_deg(P2[frames, :3, :3].double().cpu().numpy(), P1[frames, :3, :3].double().cpu().numpy())
         return {"start_turn_deg_max": round(float(turned.max()), 3), "cost": [round(c1, 3), round(c2, 3)],
-                "obs": int(both.sum()), "delta_px": round(delta, 4), "kept": "restart" if keep else "first",
+                "obs": int(both.sum()), "obs_first": int(use1.sum()), "obs_second": int(use2.sum()),
+                "delta_px": round(delta, 4), "kept": "restart" if keep else "first",
                 "apart_deg_max": round(float(moved.max()), 3), "apart_deg_mean": round(float(moved.mean()), 3),
                 "seconds": round(second.get("seconds", 0.0) + centres.get("seconds", 0.0), 2)}
 

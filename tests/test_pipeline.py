@@ -128,10 +128,17 @@ def test_polish_restart_keeps_the_lower_cost_and_leaves_a_turned_basin(orbit96, 
     err = lambda P: pose_errors(P[frames].double().numpy(), c2w[frames])["rot_deg"]  # noqa: E731
     for k in frames:
         o.poses.set(k, bad[k])
+    strict = o.fork()
     info = o.restart_polish(frames, bad, {})
     after = o.poses().detach()
     assert info["kept"] == "restart" and info["cost"][1] < info["cost"][0], info  # 2240 -> 373
     assert err(bad).max() > 3 and err(after).max() < 0.5, (err(bad), err(after))  # 6.02 -> 0.20 (the good: 0.20)
+    share = info["obs"] / info["obs_first"]
+    assert 0.95 <= share < 1 and info["obs"] <= info["obs_second"], info  # 0.9997
+    strict.cfg = strict.cfg.replace(polish_restart_min_share=(1 + share) / 2)  # the same two, on too few of the first's
+    again = strict.restart_polish(frames, bad, {})
+    assert again["cost"] == info["cost"] and again["kept"] == "first", again
+    assert torch.equal(strict.poses().detach()[frames], bad[frames])
     for k in frames:
         o.poses.set(k, good[k])
     info = o.restart_polish(frames, bad, {})

@@ -189,8 +189,8 @@ class Config:
     polish_restart_min_share: float = 0.95
     """... and only when the observations valid under both solutions, on which the two costs are compared, are at
     least this share of those valid under the first: a basin that loses tracks fits fewer of them, not better (held-
-    out synth_blurvideo at seed 1316: a second solution 143 deg from the first kept 8 % of its observations, was
-    8 % cheaper on those, and every frame failed after it)."""
+    out synth_blurvideo at seed 1316: a second solution 143 deg from the first, 8 % cheaper on the observations both
+    kept valid, 8 % of the first's; kept, every frame failed after it)."""
     polish_field_iters: int = 100
     """Field-only iterations after that polish (poses frozen), so that renders follow the polished poses."""
     match_upsample_below: int = 480

@@ -3603,9 +3603,10 @@ class Optimiser:
         cfg.n_init + 1) long.  A stretch the chain never reached (deferred frames only, no pose) is always run
         again; one it posed and got wrong only where false match sets do not abound (``abound``, as for the split
         parts) and when it is not every training frame (that is the run itself, from the same start).  Measured
-        on held-out synth_blurvideo at seed 1316: the chain went wrong from its start, frames 3-5 smeared with
-        15-16 matches a link, and none of 30 passed (COLMAP: 5 at 0.58 deg); frames 6-29 run on their own
-        register 17 at 0.40 deg.  -> [[frame, ...]]."""
+        on held-out synth_blurvideo at seed 1316, a probe on its run from before cfg.polish_restart_min_share, where
+        none of 30 passed (the chain went wrong from its start: frames 3-5, two of them smeared, linked by 15-16
+        matches): frames 6-29 run on their own register 17 at 0.40 deg (COLMAP: 5 at 0.58 deg).  -> [[frame,
+        ...]]."""
         cfg = self.cfg
         need, rec, out, cur = max(cfg.part_min_frames, cfg.n_init + 1), {r["frame"]: r for r in q}, [], []
         for k in self.train + [None]:

@@ -614,11 +614,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="ctnerf-lite", description="CT-NeRF: incremental NeRF and poses from RGB only")
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("synth", help="render a synthetic sequence (nerfstudio folder with exact depth)")
-    s.add_argument("out")
-    s.add_argument("--trajectory", default="orbit", choices=["orbit", "free", "forward", "walk"])
-    s.add_argument("--frames", type=int, default=30)
+    s.add_argument("out", help="a new folder: images/, depth/ (exact z-depth, .npy) and transforms.json")
+    s.add_argument("--trajectory", default="orbit", choices=["orbit", "free", "forward", "walk"],
+                   help="camera path: orbit (default), free (hand-held, 3-20 deg steps, roll), forward, walk (past the "
+                        "objects, looking ahead)")
+    s.add_argument("--frames", type=int, default=30, help="number of frames (default 30)")
     s.add_argument("--size", type=_size, default=(160, 120), help="WxH, e.g. 160x120")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0,
+                   help="shifts the textures and the orbit's phase and draws the free path (default 0)")
     s.add_argument("--ss", type=int, default=3, help="supersampling per axis (anti-aliasing)")
     s.add_argument("--variant", default="room", choices=list(VARIANTS),
                    help="scene: room (default), weak texture, repetitive texture, distant background, small objects "
@@ -631,47 +634,66 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-sharpest", action="store_true", help="with --video-every: keep each window's first frame")
     s.set_defaults(fn=cmd_synth)
     f = sub.add_parser("frames", help="cut a video into an image folder for run (the sharpest frame of every N)")
-    f.add_argument("video")
+    f.add_argument("video", help="a video file OpenCV can read (mp4, mov, avi, ...)")
     f.add_argument("out", help="a new or empty folder")
     f.add_argument("--fps", type=float, default=2.0, help="frames kept per second of video (default 2)")
     f.add_argument("--every", type=int, default=None, help="keep one frame of every N instead of --fps")
     f.add_argument("--no-sharpest", action="store_true", help="keep each window's first frame, not its sharpest")
     f.add_argument("--width", type=int, default=None, help="resize the frames to this width (default: the video's)")
     f.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
-    f.add_argument("--ext", choices=["png", "jpg"], default="png")
+    f.add_argument("--ext", choices=["png", "jpg"], default="png",
+                   help="image format of the frames: png (default) or jpg")
     f.add_argument("--start", type=float, default=0.0, help="skip the video before this time (seconds)")
     f.add_argument("--end", type=float, default=None, help="stop at this time (seconds)")
     f.set_defaults(fn=cmd_frames)
     i = sub.add_parser("info", help="describe a scene folder")
-    i.add_argument("path")
-    i.add_argument("--downscale", type=float, default=1)
+    i.add_argument("path", help="a scene folder (any layout `run` reads) or a transforms.json")
+    i.add_argument("--downscale", type=float, default=1, help="describe the scene at 1/N of its resolution")
     i.add_argument("--fov-deg", type=float, default=None, help="horizontal field of view for a plain image folder")
     i.set_defaults(fn=cmd_info)
     r = sub.add_parser("run", help="estimate every pose and a field from the images of DATA (RGB only)")
-    r.add_argument("data")
-    r.add_argument("--out", required=True)
-    r.add_argument("--preset", default="lite", choices=["smoke", "lite", "paper_nerfbuster", "paper_free"])
-    r.add_argument("--method", default="ctnerf", choices=["ctnerf", "barf", "cf-nerf"])
+    r.add_argument("data", help="the images: nerfstudio/Blender transforms.json, LLFF, COLMAP, IDR/NeuS (DTU), "
+                                "Middlebury, or a plain image folder (with --fov-deg); known poses are used only "
+                                "for metrics.json, never for training")
+    r.add_argument("--out", required=True, help="run folder: transforms.json, report.json, log.jsonl, checkpoint.pt "
+                                                "(a new or empty folder, or --resume)")
+    r.add_argument("--preset", default="lite", choices=["smoke", "lite", "paper_nerfbuster", "paper_free"],
+                   help="named hyper-parameters: smoke (tests, seconds), lite (a CPU; default), paper_nerfbuster and "
+                        "paper_free (the paper's, for a GPU)")
+    r.add_argument("--method", default="ctnerf", choices=["ctnerf", "barf", "cf-nerf"],
+                   help="ctnerf (default), or a baseline in the same harness: barf (every frame at once from identity, "
+                        "photometric), cf-nerf (incremental, photometric, no window BA)")
     r.add_argument("--no-reproj", action="store_true", help="ablation: photometric loss only")
     r.add_argument("--no-tracking", action="store_true", help="ablation: skip the tracking stage")
     r.add_argument("--no-window", action="store_true", help="ablation: skip window BA")
     r.add_argument("--no-global", action="store_true", help="ablation: skip global BA")
-    r.add_argument("--matcher", default="sift", choices=["sift", "dense", "lightglue", "roma"])
-    r.add_argument("--edges", choices=["neighbors", "near", "loop"], default=None)
-    r.add_argument("--track-init", choices=["previous", "pnp", "best"], default=None)
-    r.add_argument("--init-rot", choices=["fixed", "essential"], default=None)
+    r.add_argument("--matcher", default="sift", choices=["sift", "dense", "lightglue", "roma"],
+                   help="correspondences: sift (OpenCV; default), dense (DIS optical flow, checked by SIFT's epipolar "
+                        "geometry), lightglue (DISK + LightGlue, "
+                        "needs their weights), roma (needs its weights); missing weights are an error, never a "
+                        "silent fallback")
+    r.add_argument("--edges", choices=["neighbors", "near", "loop"], default=None,
+                   help="frame pairs in the correspondence losses: neighbors (the paper), near (+ i-2, i-3), loop "
+                        "(+ keyframes; the default)")
+    r.add_argument("--track-init", choices=["previous", "pnp", "best"], default=None,
+                   help="start of each new pose: previous (P_{i-1}, the paper), pnp (PnP-RANSAC on the rendered "
+                        "depth), best (PnP or the essential-matrix rotation, the lower epipolar error; the default)")
+    r.add_argument("--init-rot", choices=["fixed", "essential"], default=None,
+                   help="rotations of the first N_init frames: fixed (identity, the paper) or essential (from the "
+                        "essential matrix; the default)")
     r.add_argument("--paper-schedule", action="store_true",
                    help="the paper's choice for every beyond-the-paper lever (neighbour edges, P_{i-1} start, fixed "
                         "first rotations, no epipolar term, fixed bounds); explicit flags still win")
     r.add_argument("--test-every", type=int, default=0,
                    help="hold out every n-th frame as a test view, posed afterwards against the frozen field "
                         "(8: the paper's protocol; default 0: every frame trains, as a pose tool should)")
-    r.add_argument("--device", default="cpu")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--downscale", type=float, default=1)
-    r.add_argument("--width", type=int, default=None)
+    r.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
+    r.add_argument("--seed", type=int, default=0, help="random seed; a CPU run is deterministic for a seed (default 0)")
+    r.add_argument("--downscale", type=float, default=1, help="train at 1/N of the images' resolution (default 1)")
+    r.add_argument("--width", type=int, default=None, help="train at this width, K scaled exactly (instead of "
+                                                           "--downscale; 400 suits a CPU)")
     r.add_argument("--stride", type=int, default=1, help="use every N-th frame of the sequence (before --max-frames)")
-    r.add_argument("--max-frames", type=int, default=None)
+    r.add_argument("--max-frames", type=int, default=None, help="use only the first N frames (after --stride)")
     r.add_argument("--fov-deg", type=float, default=None, help="horizontal field of view for a plain image folder")
     r.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     r.add_argument("--force-resume", action="store_true",
@@ -683,10 +705,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("data", nargs="?", default=None, help="the run's DATA (default: the path its checkpoint names)")
     e.add_argument("--json", action="store_true", help="print one JSON object (the schema is in the README)")
     e.add_argument("--align", choices=["sim3", "sim3-rot"], default="sim3",
-                   help="Sim(3) on camera centres (BARF) or with one point along each optical axis (CF-NeRF)")
+                   help="sim3: Sim(3) on the camera centres (BARF; default); sim3-rot: with one point along each "
+                        "optical axis too (CF-NeRF)")
     e.add_argument("--test-init", choices=["run", "neighbor", "sim3"], default="run",
-                   help="start of each test pose: the run's own (its matches; default), the nearest training frame "
-                        "(the paper's), or its GT mapped by the alignment (BARF's)")
+                   help="start of each test pose: run, the run's own (its matches; default); neighbor, the nearest "
+                        "training frame (the paper's); sim3, its GT mapped by the alignment (BARF's)")
     e.add_argument("--iters", type=int, default=100, help="test-time pose optimisation iterations per test view")
     e.add_argument("--lr", type=float, default=3e-3, help="test-time pose learning rate")
     e.add_argument("--all-frames", action="store_true",
@@ -695,21 +718,25 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "per-frame errors, interpolated path) into OUT/figures")
     e.set_defaults(fn=cmd_eval)
     t = sub.add_parser("table", help="results table (paper layout) of several run folders")
-    t.add_argument("outs", nargs="+", metavar="OUT")
+    t.add_argument("outs", nargs="+", metavar="OUT", help="run folders, one row each")
     t.add_argument("--data", default=None, help="the runs' DATA (default: each checkpoint's)")
-    t.add_argument("--align", choices=["sim3", "sim3-rot"], default="sim3")
+    t.add_argument("--align", choices=["sim3", "sim3-rot"], default="sim3",
+                   help="sim3: Sim(3) on the camera centres (default); sim3-rot: with one point along each "
+                        "optical axis too")
     t.add_argument("--csv", default=None, help="also write the table as CSV here")
     t.add_argument("--all-frames", action="store_true", help="every frame's pose from the checkpoints")
     t.add_argument("--fresh", action="store_true", help="evaluate again even where OUT/eval.json exists")
     t.set_defaults(fn=cmd_table)
     x = sub.add_parser("export", help="write a run's cameras as nerfstudio, COLMAP text or TUM")
-    x.add_argument("out")
-    x.add_argument("--format", choices=["nerfstudio", "colmap", "tum"], required=True)
+    x.add_argument("out", help="a finished run folder")
+    x.add_argument("--format", choices=["nerfstudio", "colmap", "tum"], required=True,
+                   help="nerfstudio: transforms.json (OpenGL axes); colmap: a text model (cameras, images, empty "
+                        "points3D); tum: a trajectory (t tx ty tz qx qy qz qw, camera to world)")
     x.add_argument("--to", required=True, help="output folder")
     x.set_defaults(fn=cmd_export)
     d = sub.add_parser("demo", help="the main job on the embedded default scene")
-    d.add_argument("--out", default="runs/demo")
-    d.add_argument("--preset", default="lite", choices=["smoke", "lite"])
+    d.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
+    d.add_argument("--preset", default="lite", choices=["smoke", "lite"], help="lite (default) or smoke (seconds)")
     d.add_argument("--no-figures", action="store_true", help="skip the evaluation figures at the end")
     d.set_defaults(fn=cmd_demo)
     return ap

@@ -842,6 +842,29 @@ def test_paper_schedule_flag_sets_every_lever_and_explicit_flags_win():
     assert cfg.edges == "loop" and cfg.epipolar_weight == 1.5 and cfg.track_init == "previous"
 
 
+def test_every_command_line_option_says_what_it_does_and_names_its_choices_and_default():
+    """`ctnerf-lite CMD --help` explains every argument; an option with choices names each of them, and where its
+    help calls one "the default" that is the preset's (the run's options default to the config's fields)."""
+    import argparse
+
+    from ctnerf_lite.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    field = {"--edges": "edges", "--track-init": "track_init", "--init-rot": "init_rot"}
+    for cmd, p in sub.choices.items():
+        for a in p._actions:
+            if isinstance(a, argparse._HelpAction):
+                continue
+            name = f"{cmd} {a.option_strings[0] if a.option_strings else a.dest}"
+            assert a.help and len(a.help) > 10, f"{name}: no help"
+            for c in a.choices or []:
+                assert c in a.help, f"{name}: help does not name choice {c!r}"
+            if a.option_strings and a.option_strings[0] in field and cmd == "run":
+                chosen = [c for c in a.choices if f"{c} (" in a.help and "the default" in
+                          a.help.split(f"{c} (", 1)[1].split(")", 1)[0]]
+                assert chosen == [getattr(get_config("lite"), field[a.option_strings[0]])], name
+
+
 def test_per_frame_intrinsics_recover_poses():
     """Frames with different focal lengths (a zooming camera): run() takes K [N,3,3] and recovers the poses; the
     same images with one shared K (the wrong one for half the frames) do measurably worse."""

@@ -1,4 +1,4 @@
-"""The workshop command: `bash scripts/go lab` starts JupyterLab on notebooks/ and it serves the six notebooks."""
+"""The workshop command: `bash scripts/go lab` starts JupyterLab on notebooks/ and it serves the seven notebooks."""
 import json
 import os
 import signal
@@ -37,8 +37,8 @@ def test_go_lab_serves_the_six_notebooks(tmp_path):
                 if p.poll() is not None:
                     pytest.fail(f"JupyterLab exited: {p.stdout.read().decode()[-2000:]}")
                 time.sleep(1)
-        expected = sorted(x.name for x in (ROOT / "notebooks").glob("0[1-6]_*.ipynb"))
-        assert len(expected) == 6 and names == expected, names
+        expected = sorted(x.name for x in (ROOT / "notebooks").glob("0[1-7]_*.ipynb"))
+        assert len(expected) == 7 and names == expected, names
     finally:
         os.killpg(p.pid, signal.SIGTERM)
         p.wait(timeout=30)
@@ -54,7 +54,7 @@ ALLOWED_DEFS = {"01_geometry.ipynb": {"project_by_hand", "backproject_by_hand"},
                 "05_window_global_ba.ipynb": {"on_stage"}}
 
 
-@pytest.mark.parametrize("nb", sorted((ROOT / "notebooks").glob("0[1-6]_*.ipynb")), ids=lambda p: p.stem)
+@pytest.mark.parametrize("nb", sorted((ROOT / "notebooks").glob("0[1-7]_*.ipynb")), ids=lambda p: p.stem)
 def test_notebooks_call_the_package(nb):
     """One shared setup cell (ctnerf_lite.nb.setup, which prints the preset), stripped outputs, no stage, box or
     split re-implemented in a notebook (no function definitions beyond the allowed ones, no hard-coded box)."""

@@ -852,6 +852,7 @@ def test_every_command_line_option_says_what_it_does_and_names_its_choices_and_d
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     field = {"--edges": "edges", "--track-init": "track_init", "--init-rot": "init_rot"}
     for cmd, p in sub.choices.items():
+        assert "--help" in p.format_help()  # renders (a stray % in a help string would raise here)
         for a in p._actions:
             if isinstance(a, argparse._HelpAction):
                 continue

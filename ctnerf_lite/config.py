@@ -135,9 +135,6 @@ class Config:
     many (1 = a single solve)."""
     polish_tol_deg: float = 0.01
     """... stopping after the first round in which no pose turned by more than this (deg)."""
-    polish_settle: bool = True
-    """Where those rounds run out with poses still turning (an inlier set flipping between two solutions), one more
-    solve on the observations that were inliers under both of the last two (False: the last round's answer)."""
     polish_still_deg: float = 1e-4
     """Each round's solve stops once polish_still_steps accepted iterations in a row (each at the first damping
     tried) moved no pose by more than this (deg: its turn, or its centre's shift over the points' median depth);

@@ -3835,47 +3835,37 @@ class Optimiser:
         tracks' noise (:func:`track_noise_px`); the gauge frame stays.  The points restart from the new poses.
         Repeated, each round from the last one's poses (new noise, points and inliers), up to ``rounds`` or
         cfg.polish_rounds times or until no pose turns by more than cfg.polish_tol_deg (``hold_rotations``: the
-        centres and points alone, so one round).  Where the rounds run out still turning (inliers that flip between
-        two poses, each round undoing the last), cfg.polish_settle solves once more on the observations inlier under
-        both of the last two, so the answer does not hang on the parity of the rounds (``settled`` in the log).
-        -> the log entry (stage ``name``): the first round's cost and median residual before, the last solve's
-        after, and how far each round turned the poses."""
+        centres and points alone, so one round).  -> the log entry (stage ``name``): the first round's cost and
+        median residual before, the last round's after, and how far each round turned the poses."""
         cfg, P0, n_rounds = self.cfg, self.poses().detach(), rounds or self.cfg.polish_rounds
         T = self.edge_tracks()
         entry = {"frame": self.N - 1 if name == "polish" else max(frames), "stage": name, "iterations": 0,
                  "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}
         if len(frames) >= 2 and T.n:
             fixed = self.gauge_frame if self.gauge_frame in frames else frames[0]
-            P, done, before = P0, [], None
-            for r in range(n_rounds + 1):
-                if r == n_rounds and not (cfg.polish_settle and n_rounds > 1):
-                    break
+            P, done = P0, []
+            for _ in range(n_rounds):
                 sigma = track_noise_px(T, P, self.Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
                 max_px = min(max(cfg.polish_inlier_sigma * sigma, 0.5), cfg.track_max_px)
                 X, valid, inl = triangulate_tracks(T, P, self.Ks, frames, max_px, cfg.track_min_angle_deg,
                                                    return_inliers=True)
-                use = valid[T.track] & inl  # [O] the observations this round solves on
-                if r == n_rounds:  # the rounds ran out still turning: settle on what the last two poses agree on
-                    use = use & before
-                c2w, _, info = bundle_adjust(T, use, X, P, self.Ks, fixed, iters or cfg.polish_iters,
+                c2w, _, info = bundle_adjust(T, valid[T.track] & inl, X, P, self.Ks, fixed, iters or cfg.polish_iters,
                                              max(cfg.polish_huber_sigma * sigma, 0.1), cfg.polish_still_deg,
                                              cfg.polish_still_steps, hold_rotations)
                 turn = rotation_error_deg(c2w[frames, :3, :3].numpy(), P[frames, :3, :3].double().numpy())
                 done.append({**info, "sigma_px": round(sigma, 4), "turn": float(turn.max())})
-                P, before = c2w.float(), use
+                P = c2w.float()
                 if turn.max() <= cfg.polish_tol_deg:
                     break
             moved = rotation_error_deg(P[frames, :3, :3].double().numpy(), P0[frames, :3, :3].double().numpy())
             for k in frames:
                 self.poses.set(k, P[k])
-            last, rounds = done[-1], done[:n_rounds]
-            if len(done) > n_rounds:  # the settling solve: [obs of the last round, of both], how far it turned
-                entry["settled"] = {"obs": [done[-2]["obs"], last["obs"]], "turn_deg": round(last["turn"], 4)}
+            last = done[-1]
             entry.update(last, iterations=sum(r["steps"] for r in done), steps=sum(r["steps"] for r in done),
                          cost=[done[0]["cost"][0], last["cost"][1]],
                          median_px=[done[0]["median_px"][0], last["median_px"][1]],
-                         seconds=round(sum(r["seconds"] for r in done), 2), rounds=len(rounds),
-                         round_turn_deg=[round(r["turn"], 4) for r in rounds],
+                         seconds=round(sum(r["seconds"] for r in done), 2), rounds=len(done),
+                         round_turn_deg=[round(r["turn"], 4) for r in done],
                          moved_deg_max=round(float(moved.max()), 4), moved_deg_mean=round(float(moved.mean()), 4))
             entry.pop("turn")
             if name == "polish":  # how well the tracks fix each frame's rotation there (report.json)

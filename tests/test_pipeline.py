@@ -147,34 +147,6 @@ def test_polish_restart_keeps_the_lower_cost_and_leaves_a_turned_basin(orbit96, 
     assert moved.max() < 0.05, (info, moved)
 
 
-def test_polish_rounds_that_run_out_still_turning_settle_on_the_inliers_both_last_poses_agree_on(fitted10):
-    """Where the final BA's rounds end with poses still turning (on the suite: an inlier set flipping between two
-    solutions, 0.43 deg each round on held-out synth_repetitive), one more solve runs on the observations inlier
-    under both of the last two poses: fewer than the last round's, logged as ``settled``, the rounds' own log as
-    before.  Off (polish_settle=False) the last round's answer stands; a single solve (polish_rounds=1, as
-    re-registration's) and rounds that converge never settle."""
-    from ctnerf_lite.ctnerf import rotation_error_deg
-
-    base = fitted10.fork(polish_iters=100, polish_field_iters=0)
-    frames = sorted(base.active)
-    for k in range(5, 10):  # a start the rounds need several turns to leave
-        P = base.poses([k])[0].detach().clone()
-        P[:3, :3] = P[:3, :3] @ torch.as_tensor(cv2_rodrigues([0, np.radians(2.0), 0]), dtype=P.dtype)
-        base.poses.set(k, P)
-    on, off = base.fork(polish_rounds=2), base.fork(polish_rounds=2, polish_settle=False)
-    e_on, e_off = on.lm_ba(frames, "polish"), off.lm_ba(frames, "polish")
-    assert e_off["round_turn_deg"][-1] > base.cfg.polish_tol_deg and "settled" not in e_off, e_off["round_turn_deg"]
-    assert e_on["rounds"] == e_off["rounds"] == 2 and e_on["round_turn_deg"] == e_off["round_turn_deg"]
-    s = e_on["settled"]
-    assert s["obs"][0] == e_off["obs"] and 0 < s["obs"][1] <= s["obs"][0] and e_on["obs"] == s["obs"][1], s
-    R = lambda o: o.poses().detach().double().numpy()[frames, :3, :3]  # noqa: E731
-    assert rotation_error_deg(R(on), R(off)).max() == pytest.approx(s["turn_deg"], abs=1e-3)
-    one = base.fork(polish_rounds=1).lm_ba(frames, "polish")
-    assert one["rounds"] == 1 and one["round_turn_deg"][0] > base.cfg.polish_tol_deg and "settled" not in one
-    full = base.fork().lm_ba(frames, "polish")
-    assert full["round_turn_deg"][-1] <= base.cfg.polish_tol_deg and "settled" not in full, full["round_turn_deg"]
-
-
 def test_polish_rounds_reach_a_fixed_point(orbit96, fitted10):
     """The final BA's rounds (noise, points and inliers re-estimated from the last round's poses) stop where one
     more round turns no pose by more than polish_tol_deg; a single round (polish_rounds=1) stops short of it."""

@@ -287,7 +287,7 @@ def summary_line(r: dict) -> str:
         if t:
             extra = f" (before test-time optimisation {t['psnr_before']:.2f})" if t.get("psnr_before") else ""
             lpv = f", LPIPS {t['lpips']:.3f}" if t.get("lpips") is not None else ""
-            parts.append(f"{label}: PSNR {t['psnr']:.2f}{extra}, SSIM {t['ssim']:.3f}{lpv} on {t['n']}")
+            parts.append(f"{label}: PSNR {t['psnr']:.2f}{extra}, SSIM {t['ssim']:.3f}{lpv} on {t['n']} views")
     return "; ".join(parts)
 
 

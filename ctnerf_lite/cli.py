@@ -653,8 +653,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(fn=cmd_info)
     r = sub.add_parser("run", help="estimate every pose and a field from the images of DATA (RGB only)")
     r.add_argument("data", help="the images: nerfstudio/Blender transforms.json, LLFF, COLMAP, IDR/NeuS (DTU), "
-                                "Middlebury, or a plain image folder (with --fov-deg); known poses are used only "
-                                "for metrics.json, never for training")
+                                "Middlebury, Free-Dataset, or a plain image folder (K from --fov-deg or the EXIF "
+                                "focal length); known poses are used only for metrics.json, never for training")
     r.add_argument("--out", required=True, help="run folder: transforms.json, report.json, log.jsonl, checkpoint.pt "
                                                 "(a new or empty folder, or --resume)")
     r.add_argument("--preset", default="lite", choices=["smoke", "lite", "paper_nerfbuster", "paper_free"],
@@ -735,7 +735,8 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--to", required=True, help="output folder")
     x.set_defaults(fn=cmd_export)
     d = sub.add_parser("demo", help="the main job on the embedded default scene")
-    d.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
+    d.add_argument("--out", default="runs/demo", help="folder for the scene (OUT/scene) and the run (OUT/ctnerf); "
+                                                      "default runs/demo")
     d.add_argument("--preset", default="lite", choices=["smoke", "lite"], help="lite (default) or smoke (seconds)")
     d.add_argument("--no-figures", action="store_true", help="skip the evaluation figures at the end")
     d.set_defaults(fn=cmd_demo)

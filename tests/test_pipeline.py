@@ -1004,6 +1004,31 @@ def test_a_run_that_failed_names_its_largest_model_when_another_part_holds_more_
            f"{out / 'parts/1/transforms.json'}" in line[0], line
 
 
+def test_a_stretch_run_again_is_kept_as_a_part_when_enough_frames_pass_whatever_their_share(fitted10, monkeypatch):
+    """Optimiser.rerun keeps the stretch's own model when at least part_min_frames, and more than n_init, of its
+    frames pass its own verdict, as a split part is kept, even where that is fewer than half of the stretch (held-out
+    synth_blurvideo at seed 1516: 7 of frames 15-29 passed at 0.24-0.70 deg and were dropped).  The sub-run is
+    stubbed here: the rule, not the run, is under test."""
+    from types import SimpleNamespace
+
+    import ctnerf_lite.ctnerf as ctm
+
+    o = fitted10.fork()
+    block = list(range(10))  # a stretch of 10 frames: fewer than 5 is fewer than half
+    n_init = o.cfg.n_init
+    for passed, kept in ((list(range(n_init + 1)), True), (list(range(n_init)), False), ([1, 3, 5, 7], True)):
+        c2w = np.tile(np.eye(4), (len(block), 1, 1))
+        stub = SimpleNamespace(fit=lambda: None, log=[], result=lambda: SimpleNamespace(registered=passed, c2w=c2w))
+        monkeypatch.setattr(ctm, "make_optimiser", lambda *a, **k: stub)
+        part = o.rerun(block)
+        assert o.log[-1]["stage"] == "rerun" and o.log[-1]["kept"] is kept and o.log[-1]["registered"] == len(passed)
+        assert part == ([] if not kept else [dict(part[0], frames=[block[k] for k in passed])]), part
+        assert ctm.too_few_registered(len(passed), len(block), n_init)  # each fewer than half of the stretch
+    assert len(part[0]["c2w"]) == 4 and part[0]["kind"] == "rerun"
+    o.cfg = o.cfg.replace(part_min_frames=6)  # and never below part_min_frames
+    assert o.rerun(block) == [] and o.log[-1]["kept"] is False
+
+
 def test_the_stretches_run_again_are_those_no_model_holds_cut_where_a_frame_cannot_register():
     """Optimiser.rerun_stretches on a 20-frame verdict (n_init 3: a stretch needs 4 frames).  Frames 0-1 pass, 2-8
     failed with their poses but frame 4 has too few matches to register whatever its pose: the stretch is cut

@@ -2996,7 +2996,8 @@ class Optimiser:
         beside it ``depth_err_points``, the same error of the tracks' 3D points at the frame's track pixels: where the
         points are right and the rendered depth is not, the field is the limit, not the geometry.
 
-        Each scale is fixed by comparing medians; a diagnostic only (it draws no random numbers).
+        Each is :func:`depth_error_up_to_scale` over the frame's pixels.  A diagnostic only (it draws no random
+        numbers).
         """
         if self.gt_depth is None or frame not in self.active:
             return {}
@@ -3010,8 +3011,7 @@ class Optimiser:
                         False)["depth"].cpu().numpy()
         ij = np.clip(np.floor(q.cpu().numpy()).astype(int), 0, [self.W - 1, self.H - 1])
         gt = self.gt_depth[frame][ij[:, 1], ij[:, 0]]
-        s = np.median(gt) / max(np.median(z), 1e-9)
-        out = {"depth_err_matched": float(np.median(np.abs(z * s - gt) / gt))}
+        out = {"depth_err_matched": depth_error_up_to_scale(z, gt)}
         T = self.tracks
         if T is not None and T.n and self.points is not None:
             o = T.frame == frame
@@ -3022,8 +3022,7 @@ class Optimiser:
                 gp, zp = self.gt_depth[frame][ij[:, 1], ij[:, 0]], zp.cpu().numpy()
                 front = zp > 0
                 if front.any():
-                    s = np.median(gp[front]) / max(np.median(zp[front]), 1e-9)
-                    out["depth_err_points"] = float(np.median(np.abs(zp[front] * s - gp[front]) / gp[front]))
+                    out["depth_err_points"] = depth_error_up_to_scale(zp[front], gp[front])
         return out
 
     # ------------------------------------------------------------------ keyframes (beyond the paper)
@@ -4106,6 +4105,20 @@ def ssim(a: torch.Tensor, b: torch.Tensor) -> float:
     from kornia.metrics import ssim as kssim
 
     return float(kssim(a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None], 11).mean())
+
+
+def depth_error_up_to_scale(est: np.ndarray, gt: np.ndarray) -> float:
+    """Median relative depth error |s z - z*| / z* of estimated depths z [N] (in the run's units) against true ones
+    z* [N], after the one scale s that a run without ground truth cannot know: the median of the ratios z* / z.
+
+    Not the ratio of the two medians (monocular depth's usual median scaling): where a view's depths fall in two
+    groups, a near object and a far wall, the median pixel sits in the gap between them, and the ratio of medians
+    swings with it.  On a 40-frame walk towards a wall (the suite's synth_walk_start) it read a field whose depth is
+    3-4 % off, the same scale in every frame, as 26-34 % off.
+    """
+    est, gt = np.asarray(est, dtype=np.float64), np.asarray(gt, dtype=np.float64)
+    s = np.median(gt / np.maximum(est, 1e-9))
+    return float(np.median(np.abs(est * s - gt) / gt))
 
 
 def depth_error(pred: torch.Tensor, gt: torch.Tensor, mask=None) -> dict:

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from ctnerf_lite.ctnerf import Sim3, pose_errors
+from ctnerf_lite.ctnerf import Sim3, depth_error_up_to_scale, pose_errors
 from ctnerf_lite.evaluation import pose_report, read_estimate
 from data_tools.synth import trajectory
 
@@ -150,6 +150,24 @@ def run_dir(tmp_path_factory):
     out = root / "run"
     assert main(["run", str(data), "--out", str(out), "--test-every", "4", "--preset", "smoke"]) == 0
     return data, out
+
+
+@pytest.mark.parametrize("scale", [0.2, 1.0, 7.5])
+def test_depth_error_up_to_scale_reads_a_two_group_view_exactly(scale):
+    """A view with a near object and a far wall (depths in two groups, the median pixel between them) whose estimate
+    is exact at a fifth of its pixels and off by a factor 1.03 either way at the others, in an unknown scale: the
+    error reads 1 - 1/1.03 (2.9 %), at any scale, though the 20 pixels at the groups' edge, where the two medians
+    sit, are 30 % off.  The ratio of the two medians (the usual median scaling) reads it as more than 20 % off,
+    which is why the diagnostic does not use it."""
+    rng = np.random.default_rng(0)
+    gt = np.concatenate([rng.uniform(2.8, 4.5, 500), rng.uniform(9.0, 10.2, 499)])  # [999] near object, far wall
+    off = np.array([1.0, 1.03, 1 / 1.03, 1.03, 1 / 1.03])[np.arange(gt.size) % 5]  # [999]
+    off[np.argsort(gt)[490:510]] = 1.3
+    est = gt * off / scale  # [999] in the run's units
+    assert depth_error_up_to_scale(est, gt) == pytest.approx(1 - 1 / 1.03, abs=1e-9)
+    ratio_of_medians = np.median(gt) / np.median(est)
+    assert np.median(np.abs(est * ratio_of_medians - gt) / gt) > 0.2
+    assert depth_error_up_to_scale(gt / scale, gt) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_eval_json_schema_and_independent_check(run_dir, capsys):

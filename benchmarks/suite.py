@@ -14,7 +14,9 @@ with the same intrinsics.  Prints one markdown table (worst case beside the mean
 and ``suite.json`` in ``--out``.  "depth err." is the median over frames of ``depth_err_matched`` after each
 frame's global BA (the field's rendered depth at matched pixels against the exact depth: synthetic cases only);
 in brackets the same for the tracks' 3D points at their pixels (``depth_err_points``): where the points are right
-and the rendered depth is not, the field is the limit.
+and the rendered depth is not, the field is the limit.  Each frame's scale is the median of its depth ratios
+(:func:`ctnerf_lite.ctnerf.depth_error_up_to_scale`); runs before f84ab13 took the ratio of the medians, which
+read synth_walk_start's field (2.8-3.5 % off at the run's Sim(3) scale) as 26.6 % off.
 Results of a case are reused when its command is unchanged (``--fresh`` reruns).  A default is chosen on this
 table, never on one scene.
 

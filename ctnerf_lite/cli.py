@@ -302,6 +302,21 @@ def evaluate_poses(res, gt_c2w) -> dict:
             "parts": [part_errors(fr, c2w, gt_c2w[fr], extent) for fr, c2w in res.parts]}
 
 
+def alignment_warning(metrics: dict) -> str | None:
+    """The warning ``run`` prints when the registered centres fix the Sim(3) alignment's rotation loosely against the
+    rotation errors it reports (:func:`evaluate_poses`' ``metrics``), else None.  The relative rotations are named
+    where there are two registered frames to compare (with one, ``rel_rot_mean_deg`` is None)."""
+    sd = metrics.get("align_rot_sd_deg")
+    if not sd or sd <= max(0.5 * metrics["rot_mean_deg"], 0.1):
+        return None
+    rel = metrics.get("rel_rot_mean_deg")
+    rel = (f"every pair's relative rotation, which needs no alignment: {rel:.2f} deg on average; " if rel is not None
+           else "")
+    return (f"warning: the registered frames' centres fix the Sim(3) alignment's rotation only to +- {sd:.2f} deg "
+            f"(they lie close to a line or span little of the path): the rotation errors above say as much about "
+            f"that fit as about the poses ({rel}`ctnerf-lite eval --align sim3-rot` also aligns the orientations)")
+
+
 def part_errors(frames, c2w, gt_c2w, extent: float) -> dict:
     """A part's pose errors (:attr:`ctnerf_lite.ctnerf.Result.parts`), Sim(3)-aligned on its own centres (its axes and
     scale are its own): mean rotation error, centre error over the whole trajectory's ``extent``, the alignment's
@@ -482,12 +497,8 @@ def cmd_run(a) -> int:
             msg += (f"; and its position to +- {100 * cs['relative_median']:.3f} % of the scene's depth (median; "
                     f"largest {100 * cs['relative_max']:.3f} %)")
     print(msg)
-    if scene.c2w is not None and (metrics["align_rot_sd_deg"] or 0) > max(0.5 * metrics["rot_mean_deg"], 0.1):
-        print(f"warning: the registered frames' centres fix the Sim(3) alignment's rotation only to +- "
-              f"{metrics['align_rot_sd_deg']:.2f} deg (they lie close to a line or span little of the path): the "
-              f"rotation errors above say as much about that fit as about the poses (every pair's relative "
-              f"rotation, which needs no alignment: {metrics['rel_rot_mean_deg']:.2f} deg on average; `ctnerf-lite "
-              f"eval --align sim3-rot` also aligns the orientations)", file=sys.stderr)
+    if scene.c2w is not None and alignment_warning(metrics):
+        print(alignment_warning(metrics), file=sys.stderr)
     if report["unregistered"]:
         names = ", ".join(f"{u['name']} ({u['reason']})" for u in report["unregistered"][:5])
         more = f" and {len(report['unregistered']) - 5} more" if len(report["unregistered"]) > 5 else ""

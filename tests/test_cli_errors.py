@@ -147,3 +147,18 @@ def test_checkpoint_writes_are_held_to_their_share_of_the_run(data, tmp_path, ca
     assert torch.load(out / "checkpoint.pt", weights_only=False)["finished"]
     assert main(["run", str(data), "--out", str(out), "--resume", *FAST]) == 0
     assert "finished" in capsys.readouterr().out
+
+
+def test_alignment_warning_of_a_run_with_one_registered_frame_is_a_warning_not_a_crash():
+    """A run that registers one frame (a stretch of smeared video frames did) has no pair of registered frames, so no
+    relative rotation (None): the loose-alignment warning is written without it, instead of the format error that
+    ended such a run with 'internal error' before its one-line failure could be said."""
+    from ctnerf_lite.cli import alignment_warning
+
+    one = {"align_rot_sd_deg": 206.42, "rot_mean_deg": 59.41, "rel_rot_mean_deg": None}
+    w = alignment_warning(one)
+    assert w.startswith("warning:") and "+- 206.42 deg" in w and "relative rotation" not in w
+    two = dict(one, rel_rot_mean_deg=0.25)
+    assert "relative rotation, which needs no alignment: 0.25 deg" in alignment_warning(two)
+    assert alignment_warning(dict(one, align_rot_sd_deg=0.01)) is None  # firmly fixed: no warning
+    assert alignment_warning(dict(one, align_rot_sd_deg=None)) is None  # too few centres to tell

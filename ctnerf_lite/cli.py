@@ -497,8 +497,9 @@ def cmd_run(a) -> int:
             msg += (f"; and its position to +- {100 * cs['relative_median']:.3f} % of the scene's depth (median; "
                     f"largest {100 * cs['relative_max']:.3f} %)")
     print(msg)
-    if scene.c2w is not None and alignment_warning(metrics):
-        print(alignment_warning(metrics), file=sys.stderr)
+    loose = alignment_warning(metrics) if scene.c2w is not None else None
+    if loose:
+        print(loose, file=sys.stderr)
     if report["unregistered"]:
         names = ", ".join(f"{u['name']} ({u['reason']})" for u in report["unregistered"][:5])
         more = f" and {len(report['unregistered']) - 5} more" if len(report["unregistered"]) > 5 else ""

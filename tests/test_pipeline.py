@@ -1473,6 +1473,36 @@ def test_weak_link_gets_dense_matches_once(orbit96):
 
 
 
+def test_far_links_need_min_loop_matches_near_ones_min_edge_matches(orbit96):
+    """An edge to an older keyframe (a loop edge) is used only with cfg.min_loop_matches verified matches, an edge to
+    frame i-2 or i-3 with cfg.min_edge_matches, and the chain's own link to frame i-1 always: far, thinly matched
+    links on repetitive texture are false sets that bend the chain (synth_repetitive), the same count the final
+    verdict asks of a far link (cfg.link_min_matches).  Frame 8 after frames 0-7: its candidates are 7 (its own
+    link), 6 and 5 (near) and keyframes 0 and 4 (loop); pairs 0-8, 4-8, 5-8, 6-8 and 7-8 are given 49,
+    50, 20, 19 and 1 matches."""
+    imgs, _, K, _ = orbit96
+    images = imgs[:9]
+    rng = np.random.default_rng(0)
+
+    def edges_of_8(cfg):
+        n = {(0, 8): 49, (4, 8): 50, (5, 8): 20, (6, 8): 19, (7, 8): 1}
+
+        def matcher(i, j):
+            m = n.get((i, j), 200)
+            return rng.uniform(0, 96, (m, 2)), rng.uniform(0, 72, (m, 2)), np.ones(m)
+
+        opt = make_optimiser(images, K, cfg, matcher)
+        opt.active = list(range(8))
+        opt.add_edges(8)
+        return sorted(e for e in opt.edges if 8 in e)
+
+    cfg = get_config("smoke", test_every=0)
+    assert (cfg.edges, cfg.min_loop_matches, cfg.min_edge_matches) == ("loop", 50, 20)
+    assert cfg.min_loop_matches == cfg.link_min_matches
+    assert edges_of_8(cfg) == [(4, 8), (5, 8), (7, 8)]
+    assert edges_of_8(get_config("smoke", test_every=0, min_loop_matches=20)) == [(0, 8), (4, 8), (5, 8), (7, 8)]
+
+
 def test_video_steps_register_on_keyframes_and_resume_exactly():
     """A video-like orbit (0.5 deg steps, 19 frames at 96x72): frames join the chain as keyframes once they have
     1 deg of parallax to the last one; the frames between are registered on the keyframes on both sides, every frame

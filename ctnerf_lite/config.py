@@ -247,7 +247,7 @@ class Config:
     needs to be used: as many as the final verdict asks of a far link (link_min_matches), since far links with
     fewer are often false sets on repetitive texture that bend the chain (20 before 2026-12-25; on the development
     suite 50 took synth_repetitive from 10 of 30 frames registered at 0.63 deg to 18 at 0.24 and synth_smallsteps
-    from 0.79 to 0.60 deg, and left every other case within 0.02 deg)."""
+    from 0.79 to 0.60 deg, gave synth_blurvideo one frame more, and left every other case within 0.02 deg)."""
     keyframe_min_deg: float = 1.0
     """Beyond the paper: keyframes by parallax, for a sequence that moves like a video (its median consecutive pair
     triangulated at less than this, deg; :func:`ctnerf_lite.ctnerf.two_view_parallax`).  A frame then joins the

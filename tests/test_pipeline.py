@@ -112,8 +112,10 @@ def test_depth_diagnostic_of_the_points(orbit96, fitted10):
 def test_polish_restart_keeps_the_lower_cost_and_leaves_a_turned_basin(orbit96, fitted10):
     """cfg.polish_restart: a first solution with frames 5-9 turned 6 deg (as a wrong start and the frames chained
     after it leave them) is not kept: the second start, from the rotations that average every edge's own two-view
-    rotation, ends below its tracks' cost and near the truth.  From a good first solution the second start finds the
-    same minimum (whichever is kept, the poses stay)."""
+    rotation, ends below its tracks' cost and near the truth; asked to gain more (polish_restart_gain) it is refused
+    and the first stays.  From a good first solution the second start finds the same minimum (whichever is kept,
+    the poses stay).  The share gate (polish_restart_min_share) is not reached here: every observation valid under
+    the first solution is valid under both (0.9997 of them when the fixture was fitted at min_loop_matches 20)."""
     from ctnerf_lite.ctnerf import pose_errors, rotation_error_deg
 
     _, _, _, c2w = orbit96
@@ -131,11 +133,12 @@ def test_polish_restart_keeps_the_lower_cost_and_leaves_a_turned_basin(orbit96, 
     strict = o.fork()
     info = o.restart_polish(frames, bad, {})
     after = o.poses().detach()
-    assert info["kept"] == "restart" and info["cost"][1] < info["cost"][0], info  # 2240 -> 373
+    assert info["kept"] == "restart" and info["cost"][1] < info["cost"][0], info  # 2123 -> 297
     assert err(bad).max() > 3 and err(after).max() < 0.5, (err(bad), err(after))  # 6.02 -> 0.20 (the good: 0.20)
     share = info["obs"] / info["obs_first"]
-    assert 0.95 <= share < 1 and info["obs"] <= info["obs_second"], info  # 0.9997
-    strict.cfg = strict.cfg.replace(polish_restart_min_share=(1 + share) / 2)  # the same two, on too few of the first's
+    assert 0.95 <= share <= 1 and info["obs"] <= info["obs_second"], info  # 1.0 (0.9997 fitted at min_loop_matches 20)
+    gain = 1 - info["cost"][1] / info["cost"][0]
+    strict.cfg = strict.cfg.replace(polish_restart_gain=(1 + gain) / 2)  # the same two, asked to gain more than they do
     again = strict.restart_polish(frames, bad, {})
     assert again["cost"] == info["cost"] and again["kept"] == "first", again
     assert torch.equal(strict.poses().detach()[frames], bad[frames])

@@ -78,6 +78,13 @@ class Config:
     """Correspondence method: 'sift', 'dense' (DIS flow; the checks judge by SIFT), 'lightglue' or 'roma'."""
     n_m: int = 10000
     """N_m: correspondences kept per pair (those with confidence > t_m)."""
+    contour_px: float = 3.0
+    """Beyond the paper: on a uniform black or white background (most border pixels within 0.1 of it), matches
+    within this many pixels (training resolution) of the background region that touches the image border are
+    dropped, in either image, before N_m is drawn (:func:`contour_band`).  A keypoint there sees the object's
+    occluding contour, which slides over the surface as the view turns: on held-out synth_smallsteps (seed 1713)
+    the final BA started at the truth left it for 1.87 deg on such matches and stayed at 0.19 without them.  0: keep
+    them."""
     t_m: float = 0.2
     """t_m: minimum match confidence."""
     n_s_total: int = 256
@@ -413,7 +420,7 @@ RANGES = {
     "plane_res": (2, 4096), "plane_channels": (1, 256), "decoder_width": (1, 4096), "tv_weight": (0, INF),
     "dist_weight": (0, INF), "n_samples": (2, 4096), "near": (1e-6, INF), "far": (1e-6, INF),
     "box_radius": (1e-6, INF), "object_max_outside": (0, 1),
-    "scene_max_outside": (0, 1), "batch_rays": (1, 1 << 20), "n_m": (1, 1 << 24),
+    "scene_max_outside": (0, 1), "batch_rays": (1, 1 << 20), "n_m": (1, 1 << 24), "contour_px": (0, INF),
     "t_m": (0, 1),
     "n_s_total": (1, 1 << 20), "reproj_weight": (0, INF), "reproj_cap": (0, INF), "epipolar_weight": (0, INF),
 "rot_weight": (0, INF), "rot_huber_deg": (1e-6, 180), "init_loop_deg": (0, 180),
@@ -480,12 +487,13 @@ PRESETS: dict[str, Config] = {
 PAPER_SCHEDULE = dict(edges="neighbors", track_init="previous", init_rot="fixed", init_loop_deg=0.0,
                       epipolar_weight=0.0, reproj_weight=1.0, bounds="fixed", rot_weight=0.0, tracks=False,
                       ba_weight=0.0, ds_weight=0.0, polish_iters=0, polish_restart=False, reregister=False, defer=False,
-                      edge_max_sampson_px=0.0, keyframe_min_deg=0.0, background="black")
+                      edge_max_sampson_px=0.0, keyframe_min_deg=0.0, background="black", contour_px=0.0)
 """The paper's choice for each beyond-the-paper lever of the schedule and loss (``--paper-schedule``): neighbour
 edges only, tracking from P_{i-1}, the first rotations held at identity (so no loop check of them), no epipolar or
 relative-rotation term, the configured bounds, no tracks / sparse BA / depth supervision / final BA polish, no
-deferral of failed frames, no pruning of edges, every frame a keyframe.  Field-side additions (tri-plane field,
-distortion loss, matching upsampled below 480 px) stay as the preset has them."""
+deferral of failed frames, no pruning of edges, every match kept (no contour band), every frame a keyframe.
+Field-side additions (tri-plane field, distortion loss, matching upsampled below 480 px) stay as the preset has
+them."""
 
 
 def get_config(name: str = "lite", **overrides) -> Config:

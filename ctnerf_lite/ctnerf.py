@@ -649,6 +649,48 @@ def select_sparse(q, p, conf, n_m: int = 10000, t_m: float = 0.2, seed: int = 0)
     return q[keep], p[keep], conf[keep]
 
 
+def contour_band(images, px: float, near: float = 0.1, share: float = 0.6) -> tuple[np.ndarray | None, str]:
+    """Beyond the paper: where an object's occluding contour meets a uniform background.  images [N,H,W,3] in
+    [0, 1].  When more than ``share`` of the images' outer 2 pixels are within ``near`` of black (every channel) or
+    of white, each image's background is the region of pixels that near that colour which touches the border
+    (4-connected, so a dark patch inside the object is not background), and the band is every pixel within ``px``
+    of it (the background included).  A keypoint in the band sees the contour, a silhouette that slides over the
+    surface as the view turns rather than a fixed 3D point; matched over small steps, such keypoints stay within a
+    pixel of the epipolar geometry and bias it.  -> (band [N,H,W] bool or None, 'black' / 'white' / 'none')."""
+    import cv2
+
+    a = np.asarray(images, np.float32)
+    b = int(max(1, min(2, a.shape[1] // 4, a.shape[2] // 4)))
+    ring = np.concatenate([a[:, :b].reshape(-1, 3), a[:, -b:].reshape(-1, 3),
+                           a[:, b:-b, :b].reshape(-1, 3), a[:, b:-b, -b:].reshape(-1, 3)])  # [P,3]
+    black, white = float((ring.max(-1) <= near).mean()), float((ring.min(-1) >= 1.0 - near).mean())
+    if px <= 0 or max(black, white) <= share:
+        return None, "none"
+    colour = "white" if white > black else "black"
+    near_bg = a.min(-1) >= 1.0 - near if colour == "white" else a.max(-1) <= near  # [N,H,W]
+    band = np.zeros(near_bg.shape, bool)
+    for k, m in enumerate(near_bg.astype(np.uint8)):
+        _, lab = cv2.connectedComponents(m, connectivity=4)
+        rim = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+        bg = np.isin(lab, rim[rim > 0])  # [H,W]
+        band[k] = cv2.distanceTransform((~bg).astype(np.uint8), cv2.DIST_L2, 5) < px  # distance to the background
+    return band, colour
+
+
+def off_band(band_a: np.ndarray, band_b: np.ndarray, q, p) -> np.ndarray:
+    """Which matches q [M,2] (in image a) <-> p [M,2] (in b), pixels with +0.5 centres, lie outside both images'
+    contour bands (:func:`contour_band`, [H,W] each).  -> [M] bool."""
+    q, p = np.asarray(q, np.float64).reshape(-1, 2), np.asarray(p, np.float64).reshape(-1, 2)
+    H, W = band_a.shape
+
+    def inside(band, x):
+        u = np.clip(np.floor(x[:, 0]).astype(int), 0, W - 1)
+        v = np.clip(np.floor(x[:, 1]).astype(int), 0, H - 1)
+        return band[v, u]
+
+    return ~(inside(band_a, q) | inside(band_b, p))
+
+
 def draw_correspondences(pairs: list, n_total: int = 256, generator=None, every_edge: bool = False) -> list:
     """Draw N_s = n_total / len(E) matches from each pair (with replacement when a pair has fewer).
 
@@ -2531,6 +2573,7 @@ class Optimiser:
         self.matcher = matcher
         self.dense_matcher = dense_matcher or self._dense_on_training_images  # (i, j) -> like matcher; weak links
         self.judge_matcher = judge_matcher or self._sift_on_training_images  # (i, j) -> SIFT matches for the checks
+        self.band, self.band_colour = contour_band(self.images.cpu().numpy(), cfg.contour_px)  # [N,H,W] bool / None
         self.callback = callback
         self.gt_depth = gt_depth  # diagnostics only (never a training signal)
         self.names = names  # frame labels for warnings (default "frame <index>")
@@ -2579,8 +2622,17 @@ class Optimiser:
         return (q, p, c) if (i, j) == key else (p, q, c)
 
     def _matched(self, key: tuple):
-        """The matcher's matches of pair ``key`` (i < j) with M_sparse selection, as tensors."""
-        return _pair_tensors(*select_sparse(*self.matcher(*key), self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed))
+        """The matcher's matches of pair ``key`` (i < j) off the contour band, with M_sparse selection, as tensors."""
+        return self._selected(key, self.matcher(*key))
+
+    def _selected(self, key: tuple, matches: tuple):
+        """Matches (q, p, conf) of pair ``key`` from a matcher, without those in either image's contour band
+        (cfg.contour_px, :func:`contour_band`), then M_sparse selection (:func:`select_sparse`), as tensors."""
+        q, p, c = matches
+        if self.band is not None and len(q):
+            keep = off_band(self.band[key[0]], self.band[key[1]], q, p)
+            q, p, c = np.asarray(q)[keep], np.asarray(p)[keep], np.asarray(c)[keep]
+        return _pair_tensors(*select_sparse(q, p, c, self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed))
 
     def peek_pair(self, i: int, j: int):
         """:meth:`pair` without keeping it (the choice of keyframes looks at pairs the chain may never use; the
@@ -2613,8 +2665,7 @@ class Optimiser:
         if key in self.densified or self.cfg.matcher == "dense":
             return 0
         q0, p0, c0 = self.pair(*key)
-        q, p, c = select_sparse(*self.dense_matcher(*key), self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed)
-        q, p, c = _pair_tensors(q, p, c)
+        q, p, c = self._selected(key, self.dense_matcher(*key))
         self.pairs[key] = (torch.cat([q0, q]), torch.cat([p0, p]), torch.cat([c0, c]))
         self.densified[key] = len(q0)
         self.rel_rot.pop(key, None)
@@ -2627,8 +2678,7 @@ class Optimiser:
         (measured on synth_weak with ``--matcher dense``: judged on the flow, 17 of 30 frames were written out at
         98 deg)."""
         if key not in self.judge:
-            self.judge[key] = _pair_tensors(*select_sparse(*self.judge_matcher(*key), self.cfg.n_m, self.cfg.t_m,
-                                                           seed=self.cfg.seed))
+            self.judge[key] = self._selected(key, self.judge_matcher(*key))
         return self.judge[key]
 
     def sparse_pairs(self) -> dict:

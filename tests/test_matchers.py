@@ -235,3 +235,64 @@ def test_fundamental_falls_back_to_ransac_only_when_usac_raises(monkeypatch):
     F, keep2 = matchers.find_fundamental(q, p, 1.0)
     assert calls == [cv2.USAC_MAGSAC, cv2.FM_RANSAC]
     assert F is not None and keep2[40:].mean() > 0.97 and keep2[:40].sum() <= 4
+
+
+@pytest.mark.parametrize("colour", ["black", "white"])
+def test_contour_band_is_the_border_background_and_px_around_it(colour):
+    """contour_band: on a uniform background the band is the background region touching the border and every pixel
+    within px of it; a background-coloured patch inside the object is not background; a textured room, or px 0,
+    gives none."""
+    from ctnerf_lite.ctnerf import contour_band
+
+    rng = np.random.default_rng(1)
+    bg = 0.0 if colour == "black" else 1.0
+    imgs = np.full((2, 48, 64, 3), bg, np.float32)
+    imgs[:, 8:40, 12:52] = rng.uniform(0.2, 0.8, (2, 32, 40, 3))  # the object
+    imgs[:, 20:24, 30:34] = bg  # a patch of the background's colour inside it
+    imgs = np.clip(imgs + rng.normal(0, 0.01, imgs.shape), 0, 1).astype(np.float32)  # sensor noise
+    band, got = contour_band(imgs, 3.0)
+    assert got == colour and band.shape == (2, 48, 64)
+    expect = np.ones((48, 64), bool)
+    expect[10:38, 14:50] = False  # 3 px or more from the background (straight distances are exact)
+    assert (band == expect).all(), np.argwhere(band != expect)[:5]
+    assert not band[:, 18:26, 28:36].any()  # the inner patch and its surroundings are not background
+    assert contour_band(imgs, 0.0) == (None, "none")
+    room = make_scene("orbit", 2, (64, 48), ss=1)[0]
+    assert contour_band(room, 3.0) == (None, "none")
+
+
+def test_matches_on_an_objects_contour_are_biased_and_the_run_drops_them():
+    """The premise of cfg.contour_px, on exact geometry: SIFT matches in the contour band of an object on black (2
+    deg steps) are off their true positions several times more than the rest (measured at seeds 3, 13, 21: medians
+    0.27-0.37 px against 0.12-0.14, beyond 1 px 19-24 % against 1.4-2.0 %; a band keypoint whose ray misses the
+    object counts as wrong).  The optimiser's matches are the off-band ones, in both images, drawn after the cut;
+    with contour_px 0 every match is kept."""
+    from ctnerf_lite.config import get_config
+    from ctnerf_lite.ctnerf import contour_band, make_optimiser, off_band
+    from data_tools.synth import scene_spec
+
+    imgs, _, K, c2w = make_scene("orbit", 3, (160, 120), seed=13, variant="dark", arc_deg=6.0)
+    band, colour = contour_band(imgs, 3.0)
+    assert colour == "black"
+    on, off = [], []
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        q, p, _ = match(imgs[i], imgs[j], "sift", upsample_below=480)
+        pt, _, vis = true_matches(q, K, c2w[i], c2w[j], spec=scene_spec("dark", 13))
+        err = np.where(vis, np.linalg.norm(p - pt, axis=1), np.inf)
+        keep = off_band(band[i], band[j], q, p)
+        on.append(err[~keep])
+        off.append(err[keep])
+    on, off = np.concatenate(on), np.concatenate(off)
+    assert len(on) > 100 and len(off) > 300, (len(on), len(off))
+    assert np.median(on) > 1.8 * np.median(off), (np.median(on), np.median(off))  # measured 0.367 / 0.138
+    assert (on > 1).mean() > 5 * (off > 1).mean(), ((on > 1).mean(), (off > 1).mean())  # 0.200 / 0.014
+    matcher = lambda i, j: match(imgs[i], imgs[j], "sift", upsample_below=480)  # noqa: E731
+    for px in (3.0, 0.0):
+        o = make_optimiser(imgs, K, get_config("smoke", contour_px=px), matcher)
+        q, p, _ = (t.numpy() for t in o.pair(0, 1))
+        q0, p0, _ = matcher(0, 1)
+        if px:
+            assert o.band is not None and len(q) == off_band(band[0], band[1], q0, p0).sum() < len(q0)
+            assert off_band(band[0], band[1], q, p).all()
+        else:
+            assert o.band is None and len(q) == len(q0)

@@ -115,7 +115,8 @@ def test_polish_restart_keeps_the_lower_cost_and_leaves_a_turned_basin(orbit96, 
     rotation, ends below its tracks' cost and near the truth; asked to gain more (polish_restart_gain) it is refused
     and the first stays.  From a good first solution the second start finds the same minimum (whichever is kept,
     the poses stay).  The share gate (polish_restart_min_share) is not reached here: every observation valid under
-    the first solution is valid under both (0.9997 of them when the fixture was fitted at min_loop_matches 20)."""
+    the first solution is valid under both (0.9997 of them when the fixture was fitted at min_loop_matches 20); the
+    next test reaches it."""
     from ctnerf_lite.ctnerf import pose_errors, rotation_error_deg
 
     _, _, _, c2w = orbit96
@@ -148,6 +149,45 @@ def test_polish_restart_keeps_the_lower_cost_and_leaves_a_turned_basin(orbit96, 
     R = lambda P: P[frames, :3, :3].double().numpy()  # noqa: E731
     moved = rotation_error_deg(R(o.poses().detach()), R(good))
     assert moved.max() < 0.05, (info, moved)
+
+
+def test_polish_restart_refuses_a_second_solution_that_explains_fewer_observations(orbit96, fitted10):
+    """cfg.polish_restart_min_share: a second start that leaves one frame far off (frame 9 turned 20 deg more than
+    the averaged rotations put it; the BA cannot bring it back) ends cheaper on the observations valid under both
+    solutions, which leave frame 9's out: its cost passes the gain gate, and only the share gate (0.74 of the
+    first's observations compared, measured) keeps the first solution.  Without that gate the second is kept, and
+    frame 9 with it, 20 deg off."""
+    from ctnerf_lite.ctnerf import pose_errors
+
+    _, _, _, c2w = orbit96
+    o = fitted10.fork(polish_iters=100, polish_field_iters=0)
+    frames = sorted(o.active)
+    o.lm_ba(frames, "polish")
+    bad = o.poses().detach().clone()
+    turn = torch.as_tensor(cv2_rodrigues([0, np.radians(6.0), 0]), dtype=bad.dtype)
+    for k in range(5, 10):  # a first solution in a turned basin, as in the test above
+        bad[k, :3, :3] = bad[k, :3, :3] @ turn
+        o.poses.set(k, bad[k])
+    far = torch.as_tensor(cv2_rodrigues([np.radians(20.0), 0, 0]), dtype=torch.float64)
+    err = lambda P: pose_errors(P[frames].double().numpy(), c2w[frames])["rot_deg"]  # noqa: E731
+    for min_share in (o.cfg.polish_restart_min_share, 0.0):
+        s = o.fork(polish_restart_min_share=min_share)
+        averaged = s.averaged_start
+
+        def second_start(fr, P, averaged=averaged):  # the averaged start, with frame 9 turned far off
+            out = averaged(fr, P)
+            out[9, :3, :3] = out[9, :3, :3] @ far
+            return out
+
+        s.averaged_start = second_start
+        info = s.restart_polish(frames, bad, {})
+        share = info["obs"] / info["obs_first"]
+        assert share < 0.9 and info["cost"][1] < info["cost"][0] * (1 - s.cfg.polish_restart_gain), info
+        after = err(s.poses().detach())
+        if min_share > 0:
+            assert info["kept"] == "first" and torch.equal(s.poses().detach()[frames], bad[frames]), info
+        else:
+            assert info["kept"] == "restart" and after[9] > 15 and after[:9].max() < 0.5, (info, after)
 
 
 def test_polish_rounds_reach_a_fixed_point(orbit96, fitted10):

@@ -79,12 +79,12 @@ class Config:
     n_m: int = 10000
     """N_m: correspondences kept per pair (those with confidence > t_m)."""
     contour_px: float = 3.0
-    """Beyond the paper: on a uniform black or white background (most border pixels within 0.1 of it), matches
-    within this many pixels (training resolution) of the background region that touches the image border are
-    dropped, in either image, before N_m is drawn (:func:`contour_band`).  A keypoint there sees the object's
-    occluding contour, which slides over the surface as the view turns: on held-out synth_smallsteps (seed 1713)
-    the final BA started at the truth left it for 1.87 deg on such matches and stayed at 0.19 without them.  0: keep
-    them."""
+    """Beyond the paper: on a uniform black or white background (most border pixels within 0.1 of it), the
+    Levenberg-Marquardt solves (the final BA, its restart, re-registration) leave out matches within this many
+    pixels (training resolution) of the background region that touches the image border, in either image
+    (:func:`contour_band`, :meth:`Optimiser.ba_tracks`).  A keypoint there sees the object's occluding contour,
+    which slides over the surface as the view turns: on held-out synth_smallsteps (seed 1713) the final BA started
+    at the truth left it for 1.87 deg with them and stayed at 0.19 without.  0: keep them."""
     t_m: float = 0.2
     """t_m: minimum match confidence."""
     n_s_total: int = 256

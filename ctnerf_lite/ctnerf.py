@@ -2602,6 +2602,7 @@ class Optimiser:
         self.bounds_note: str | None = None  # a change of the bounds, for the next log entry (check_bounds)
         self._drawn_from = None  # the edge set whose matches are concatenated for drawing (see draw)
         self._edge_tracks = None  # (edges, their match tuples, Tracks): what edge_tracks last built
+        self._ba_tracks = None  # (the edge_tracks they came from, Tracks): what ba_tracks last built
         self.active: list = []  # training frames registered so far, in the order they joined
         self.keyframes: list | None = None  # the training frames that join the chain (choose_keyframes); None: all
         self.deferred: dict = {}  # frame -> why it failed its check (retried later; unregistered if it never passes)
@@ -2622,17 +2623,12 @@ class Optimiser:
         return (q, p, c) if (i, j) == key else (p, q, c)
 
     def _matched(self, key: tuple):
-        """The matcher's matches of pair ``key`` (i < j) off the contour band, with M_sparse selection, as tensors."""
-        return self._selected(key, self.matcher(*key))
+        """The matcher's matches of pair ``key`` (i < j) with M_sparse selection, as tensors."""
+        return self._selected(self.matcher(*key))
 
-    def _selected(self, key: tuple, matches: tuple):
-        """Matches (q, p, conf) of pair ``key`` from a matcher, without those in either image's contour band
-        (cfg.contour_px, :func:`contour_band`), then M_sparse selection (:func:`select_sparse`), as tensors."""
-        q, p, c = matches
-        if self.band is not None and len(q):
-            keep = off_band(self.band[key[0]], self.band[key[1]], q, p)
-            q, p, c = np.asarray(q)[keep], np.asarray(p)[keep], np.asarray(c)[keep]
-        return _pair_tensors(*select_sparse(q, p, c, self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed))
+    def _selected(self, matches: tuple):
+        """M_sparse selection (:func:`select_sparse`) of a matcher's (q, p, conf), as tensors."""
+        return _pair_tensors(*select_sparse(*matches, self.cfg.n_m, self.cfg.t_m, seed=self.cfg.seed))
 
     def peek_pair(self, i: int, j: int):
         """:meth:`pair` without keeping it (the choice of keyframes looks at pairs the chain may never use; the
@@ -2665,7 +2661,7 @@ class Optimiser:
         if key in self.densified or self.cfg.matcher == "dense":
             return 0
         q0, p0, c0 = self.pair(*key)
-        q, p, c = self._selected(key, self.dense_matcher(*key))
+        q, p, c = self._selected(self.dense_matcher(*key))
         self.pairs[key] = (torch.cat([q0, q]), torch.cat([p0, p]), torch.cat([c0, c]))
         self.densified[key] = len(q0)
         self.rel_rot.pop(key, None)
@@ -2678,7 +2674,7 @@ class Optimiser:
         (measured on synth_weak with ``--matcher dense``: judged on the flow, 17 of 30 frames were written out at
         98 deg)."""
         if key not in self.judge:
-            self.judge[key] = self._selected(key, self.judge_matcher(*key))
+            self.judge[key] = self._selected(self.judge_matcher(*key))
         return self.judge[key]
 
     def sparse_pairs(self) -> dict:
@@ -2904,6 +2900,30 @@ class Optimiser:
         if c is None or c[0] != self.edges or len(c[1]) != len(ms) or any(x is not y for x, y in zip(c[1], ms)):
             self._edge_tracks = (list(self.edges), ms, build_tracks(self.pairs, self.edges))
         return self._edge_tracks[2]
+
+    def ba_tracks(self) -> Tracks:
+        """The tracks the Levenberg-Marquardt solves (:meth:`lm_ba`: the final BA, its restart, re-registration)
+        fit: :meth:`edge_tracks` without the matches in either image's contour band (cfg.contour_px,
+        :func:`contour_band`; the same tracks where there is no band).  A contour keypoint is a few tenths of a pixel
+        off a fixed point (the silhouette slides): harmless to chaining, to the stages' losses and to the checks,
+        which work at 0.5-3 px, but a bias to solves that fit the poses to a tenth of a pixel (held-out
+        synth_smallsteps at seed 1713: that BA started at the truth ended 1.87 deg off with them, 0.19 without).
+        Dropping them everywhere instead cost lego_orbit its link 12-13 (median epipolar error 0.58 px on the
+        matches left), splitting it into parts of 13 and 12 frames."""
+        T = self.edge_tracks()
+        if self.band is None:
+            return T
+        if self._ba_tracks is None or self._ba_tracks[0] is not T:
+            pairs = {}
+            for a, b in self.edges:
+                key = (min(a, b), max(a, b))
+                if key in self.pairs and len(self.pairs[key][0]):
+                    q, p, c = self.pairs[key]
+                    keep = torch.as_tensor(off_band(self.band[key[0]], self.band[key[1]], q.cpu().numpy(),
+                                                             p.cpu().numpy()))
+                    pairs[key] = (q[keep], p[keep], c[keep])
+            self._ba_tracks = (T, build_tracks(pairs, self.edges))
+        return self._ba_tracks[1]
 
     def update_tracks(self, posed: list):
         """Rebuild the tracks from every training edge and triangulate them from the ``posed`` frames (as
@@ -3842,7 +3862,7 @@ class Optimiser:
         (between near-equal minima 1 deg apart, synth_dark's, the lower by 0.006 % was the worse; with the centres'
         round two development cases keep the second, 0.5-0.6 % cheaper, the other 20 the first).  -> what was
         compared (the log entry's ``restart``)."""
-        cfg, T, Ks = self.cfg, self.edge_tracks(), self.Ks.cpu()
+        cfg, T, Ks = self.cfg, self.ba_tracks(), self.Ks.cpu()
         P1 = self.poses().detach().clone()
         sigma = track_noise_px(T, P1, Ks, frames, cfg.track_max_px, cfg.track_min_angle_deg)
         delta = max(cfg.polish_huber_sigma * sigma, 0.1)
@@ -3888,7 +3908,7 @@ class Optimiser:
         centres and points alone, so one round).  -> the log entry (stage ``name``): the first round's cost and
         median residual before, the last round's after, and how far each round turned the poses."""
         cfg, P0, n_rounds = self.cfg, self.poses().detach(), rounds or self.cfg.polish_rounds
-        T = self.edge_tracks()
+        T = self.ba_tracks()
         entry = {"frame": self.N - 1 if name == "polish" else max(frames), "stage": name, "iterations": 0,
                  "photo": float("nan"), "reproj": float("nan"), "seconds": 0.0}
         if len(frames) >= 2 and T.n:

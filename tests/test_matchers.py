@@ -261,12 +261,12 @@ def test_contour_band_is_the_border_background_and_px_around_it(colour):
     assert contour_band(room, 3.0) == (None, "none")
 
 
-def test_matches_on_an_objects_contour_are_biased_and_the_run_drops_them():
+def test_matches_on_an_objects_contour_are_biased_and_the_solves_leave_them_out():
     """The premise of cfg.contour_px, on exact geometry: SIFT matches in the contour band of an object on black (2
     deg steps) are off their true positions several times more than the rest (measured at seeds 3, 13, 21: medians
     0.27-0.37 px against 0.12-0.14, beyond 1 px 19-24 % against 1.4-2.0 %; a band keypoint whose ray misses the
-    object counts as wrong).  The optimiser's matches are the off-band ones, in both images, drawn after the cut;
-    with contour_px 0 every match is kept."""
+    object counts as wrong).  The optimiser's Levenberg-Marquardt solves fit tracks without them (ba_tracks), in
+    either image; its stages and checks keep every match.  With contour_px 0 the solves' tracks are the stages'."""
     from ctnerf_lite.config import get_config
     from ctnerf_lite.ctnerf import contour_band, make_optimiser, off_band
     from data_tools.synth import scene_spec
@@ -289,10 +289,14 @@ def test_matches_on_an_objects_contour_are_biased_and_the_run_drops_them():
     matcher = lambda i, j: match(imgs[i], imgs[j], "sift", upsample_below=480)  # noqa: E731
     for px in (3.0, 0.0):
         o = make_optimiser(imgs, K, get_config("smoke", contour_px=px), matcher)
-        q, p, _ = (t.numpy() for t in o.pair(0, 1))
-        q0, p0, _ = matcher(0, 1)
-        if px:
-            assert o.band is not None and len(q) == off_band(band[0], band[1], q0, p0).sum() < len(q0)
-            assert off_band(band[0], band[1], q, p).all()
+        for e in ((0, 1), (1, 2), (0, 2)):
+            o.pair(*e)
+            o.edges.append(e)
+        T, B = o.edge_tracks(), o.ba_tracks()
+        inside = lambda t: o.band[t.frame, t.uv[:, 1].long(), t.uv[:, 0].long()] if o.band is not None \
+            else np.zeros(len(t.frame), bool)  # noqa: E731
+        if px:  # the stages' tracks keep every match; the solves' tracks are the off-band ones
+            assert inside(T).any() and not inside(B).any() and 0 < B.n < T.n, (T.n, B.n)
+            assert len(o.pair(0, 1)[0]) == len(matcher(0, 1)[0])
         else:
-            assert o.band is None and len(q) == len(q0)
+            assert o.band is None and B is T

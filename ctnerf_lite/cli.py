@@ -411,8 +411,8 @@ def cmd_run(a) -> int:
               f"--set background=white|black decides it)")
     band, colour = contour_band(scene.images, cfg.contour_px)
     if band is not None:
-        print(f"contour band: a uniform {colour} background; matches within {cfg.contour_px:g} px of it are dropped "
-              f"({100 * band.mean():.0f} % of the pixels; --set contour_px=0 keeps them)")
+        print(f"contour band: a uniform {colour} background; the final BA leaves out matches within "
+              f"{cfg.contour_px:g} px of it ({100 * band.mean():.0f} % of the pixels; --set contour_px=0 keeps them)")
     if cfg.device == "cpu" and scene.size[0] > 1024:
         print(f"note: training at {scene.size[0]} px wide on a CPU holds {scene.images.nbytes / 2**30:.1f} GiB of "
               f"images; the presets are measured at <= 400 px (--width 400)", file=sys.stderr)

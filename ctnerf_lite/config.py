@@ -78,13 +78,15 @@ class Config:
     """Correspondence method: 'sift', 'dense' (DIS flow; the checks judge by SIFT), 'lightglue' or 'roma'."""
     n_m: int = 10000
     """N_m: correspondences kept per pair (those with confidence > t_m)."""
-    contour_px: float = 3.0
-    """Beyond the paper: on a uniform black or white background (most border pixels within 0.1 of it), the
-    Levenberg-Marquardt solves (the final BA, its restart, re-registration) leave out matches within this many
-    pixels (training resolution) of the background region that touches the image border, in either image
-    (:func:`contour_band`, :meth:`Optimiser.ba_tracks`).  A keypoint there sees the object's occluding contour,
-    which slides over the surface as the view turns: on held-out synth_smallsteps (seed 1713) the final BA started
-    at the truth left it for 1.87 deg with them and stayed at 0.19 without.  0: keep them."""
+    contour_px: float = 0.0
+    """Beyond the paper, off by default: on a uniform black or white background (most border pixels within 0.1 of
+    it), the Levenberg-Marquardt solves (the final BA, its restart, re-registration) leave out matches within this
+    many pixels (training resolution) of the background region that touches the image border, in either image
+    (:func:`contour_band`, :meth:`Optimiser.ba_tracks`; 3 is the value measured).  A keypoint there sees the
+    object's occluding contour, which on a smooth surface slides as the view turns: at 3, held-out synth_smallsteps
+    (seed 1713) 1.87 -> 0.19 deg and the development one 0.60 -> 0.42; but where the contour is made of corners it
+    is information: lego_orbit 0.60 -> 0.77 deg, lego_every2 7 -> 6 of 13 frames (its final BA started at the truth
+    0.65 deg with them, 0.86 without), templeRing as before.  0: keep them."""
     t_m: float = 0.2
     """t_m: minimum match confidence."""
     n_s_total: int = 256

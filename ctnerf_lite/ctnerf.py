@@ -2905,11 +2905,11 @@ class Optimiser:
         """The tracks the Levenberg-Marquardt solves (:meth:`lm_ba`: the final BA, its restart, re-registration)
         fit: :meth:`edge_tracks` without the matches in either image's contour band (cfg.contour_px,
         :func:`contour_band`; the same tracks where there is no band).  A contour keypoint is a few tenths of a pixel
-        off a fixed point (the silhouette slides): harmless to chaining, to the stages' losses and to the checks,
-        which work at 0.5-3 px, but a bias to solves that fit the poses to a tenth of a pixel (held-out
-        synth_smallsteps at seed 1713: that BA started at the truth ended 1.87 deg off with them, 0.19 without).
-        Dropping them everywhere instead cost lego_orbit its link 12-13 (median epipolar error 0.58 px on the
-        matches left), splitting it into parts of 13 and 12 frames."""
+        off a fixed point where the surface is smooth (the silhouette slides): harmless to chaining, to the stages'
+        losses and to the checks, which work at 0.5-3 px, but a bias to solves that fit the poses to a tenth of a
+        pixel (held-out synth_smallsteps at seed 1713: that BA started at the truth ended 1.87 deg off with them,
+        0.19 without).  Dropped from every loss and check instead, they cost lego_orbit its link 12-13 (median
+        epipolar error 0.58 px on the matches left), splitting it into parts of 13 and 12 frames."""
         T = self.edge_tracks()
         if self.band is None:
             return T

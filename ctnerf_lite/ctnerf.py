@@ -454,15 +454,21 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, dnorm: to
     return {"rgb": out_rgb, "depth": depth, "opacity": acc, "weights": w}
 
 
+def border_pixels(images, border: int = 2) -> np.ndarray:
+    """The outer ``border`` pixels of every image (fewer where an image is under 4x that size), images [N,H,W,3]
+    -> [P,3]."""
+    a = np.asarray(images)
+    b = int(max(1, min(border, a.shape[1] // 4, a.shape[2] // 4)))
+    return np.concatenate([a[:, :b].reshape(-1, 3), a[:, -b:].reshape(-1, 3),
+                           a[:, b:-b, :b].reshape(-1, 3), a[:, b:-b, -b:].reshape(-1, 3)])
+
+
 def estimate_background(images, border: int = 2, near: float = 0.1, share: float = 0.6) -> tuple[str, float]:
     """Beyond the paper: is the sequence an object on white?  images [N,H,W,3] in [0,1].  Looks at the outer
     ``border`` pixels of every image: 'white' when more than ``share`` of them are within ``near`` of white in
     every channel (composite the residual transmittance on white, as NeRF does for its Blender scenes), else
     'black' (nothing added: a dark background, or none).  -> (name, the share of border pixels near white)."""
-    a = np.asarray(images)
-    b = int(max(1, min(border, a.shape[1] // 4, a.shape[2] // 4)))
-    ring = np.concatenate([a[:, :b].reshape(-1, 3), a[:, -b:].reshape(-1, 3),
-                           a[:, b:-b, :b].reshape(-1, 3), a[:, b:-b, -b:].reshape(-1, 3)])  # [P,3]
+    ring = border_pixels(images, border)  # [P,3]
     white = float((ring.min(-1) >= 1.0 - near).mean()) if len(ring) else 0.0
     return ("white" if white > share else "black"), white
 
@@ -660,9 +666,7 @@ def contour_band(images, px: float, near: float = 0.1, share: float = 0.6) -> tu
     import cv2
 
     a = np.asarray(images, np.float32)
-    b = int(max(1, min(2, a.shape[1] // 4, a.shape[2] // 4)))
-    ring = np.concatenate([a[:, :b].reshape(-1, 3), a[:, -b:].reshape(-1, 3),
-                           a[:, b:-b, :b].reshape(-1, 3), a[:, b:-b, -b:].reshape(-1, 3)])  # [P,3]
+    ring = border_pixels(a)  # [P,3]
     black, white = float((ring.max(-1) <= near).mean()), float((ring.min(-1) >= 1.0 - near).mean())
     if px <= 0 or max(black, white) <= share:
         return None, "none"

@@ -84,7 +84,7 @@ class Config:
     many pixels (training resolution) of the background region that touches the image border, in either image
     (:func:`contour_band`, :meth:`Optimiser.ba_tracks`; 3 is the value measured).  A keypoint there sees the
     object's occluding contour, which on a smooth surface slides as the view turns: at 3, held-out synth_smallsteps
-    (seed 1713) 1.87 -> 0.19 deg and the development one 0.60 -> 0.42; but where the contour is made of corners it
+    (seed 1713) 1.87 -> 0.26 deg and the development one 0.60 -> 0.42; but where the contour is made of corners it
     is information: lego_orbit 0.60 -> 0.77 deg, lego_every2 7 -> 6 of 13 frames (its final BA started at the truth
     0.65 deg with them, 0.86 without), templeRing as before.  0: keep them."""
     t_m: float = 0.2

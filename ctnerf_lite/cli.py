@@ -206,7 +206,7 @@ def centre_sd_summary(reg: list) -> dict:
 
 def registration_report(scene, res) -> dict:
     """report.json: which frames were registered, and for the others why (frame_quality's records)."""
-    from ctnerf_lite.ctnerf import contour_band
+    from ctnerf_lite.ctnerf import uniform_background
 
     per = [{"name": scene.names[r["frame"]], **r} for r in res.quality]
     video = scene.meta.get("video")
@@ -221,7 +221,8 @@ def registration_report(scene, res) -> dict:
                            "max_sampson_px": res.cfg.quality_max_sampson_px,
                            "warn_min_matches": res.cfg.warn_min_matches,
                            "contour_px": res.cfg.contour_px,
-                           "contour_background": contour_band(scene.images, res.cfg.contour_px)[1]},
+                           "contour_background": uniform_background(scene.images) if res.cfg.contour_px > 0
+                           else "none"},
             "warnings": res.warnings,
             "parts": [{"part": n, "file": f"parts/{n}/transforms.json", "frames": [scene.names[k] for k in fr],
                        "frame_index": list(fr)} for n, (fr, _) in enumerate(res.parts, 1)],
@@ -371,7 +372,7 @@ def cmd_run(a) -> int:
     from ctnerf_lite.matchers import require
 
     require(cfg.matcher)  # a missing learned matcher is named now, not after the first frames
-    from ctnerf_lite.ctnerf import contour_band, estimate_background, resolve_background
+    from ctnerf_lite.ctnerf import estimate_background, resolve_background, uniform_background
 
     # 'auto' is decided once, here, so that --resume compares decided settings
     bg_name, bg_share = estimate_background(scene.images) if cfg.background == "auto" else (cfg.background, None)
@@ -409,10 +410,10 @@ def cmd_run(a) -> int:
         print(f"background {cfg.background}: {100 * bg_share:.0f} % of the images' border "
               f"pixels are near white ({'composited on white' if cfg.white_bg else 'nothing composited'}; "
               f"--set background=white|black decides it)")
-    band, colour = contour_band(scene.images, cfg.contour_px)
-    if band is not None:
+    colour = uniform_background(scene.images) if cfg.contour_px > 0 else "none"
+    if colour != "none":
         print(f"contour band: a uniform {colour} background; the final BA leaves out matches within "
-              f"{cfg.contour_px:g} px of it ({100 * band.mean():.0f} % of the pixels; --set contour_px=0 keeps them)")
+              f"{cfg.contour_px:g} px of it (--set contour_px=0 keeps them)")
     if cfg.device == "cpu" and scene.size[0] > 1024:
         print(f"note: training at {scene.size[0]} px wide on a CPU holds {scene.images.nbytes / 2**30:.1f} GiB of "
               f"images; the presets are measured at <= 400 px (--width 400)", file=sys.stderr)

@@ -655,6 +655,16 @@ def select_sparse(q, p, conf, n_m: int = 10000, t_m: float = 0.2, seed: int = 0)
     return q[keep], p[keep], conf[keep]
 
 
+def uniform_background(images, near: float = 0.1, share: float = 0.6) -> str:
+    """'black' or 'white' where more than ``share`` of the images' border pixels (:func:`border_pixels`) are within
+    ``near`` of it in every channel (the more common of the two), else 'none'.  images [N,H,W,3] in [0, 1]."""
+    ring = border_pixels(images)  # [P,3]
+    black, white = float((ring.max(-1) <= near).mean()), float((ring.min(-1) >= 1.0 - near).mean())
+    if max(black, white) <= share:
+        return "none"
+    return "white" if white > black else "black"
+
+
 def contour_band(images, px: float, near: float = 0.1, share: float = 0.6) -> tuple[np.ndarray | None, str]:
     """Beyond the paper: where an object's occluding contour meets a uniform background.  images [N,H,W,3] in
     [0, 1].  When more than ``share`` of the images' outer 2 pixels are within ``near`` of black (every channel) or
@@ -666,11 +676,9 @@ def contour_band(images, px: float, near: float = 0.1, share: float = 0.6) -> tu
     import cv2
 
     a = np.asarray(images, np.float32)
-    ring = border_pixels(a)  # [P,3]
-    black, white = float((ring.max(-1) <= near).mean()), float((ring.min(-1) >= 1.0 - near).mean())
-    if px <= 0 or max(black, white) <= share:
+    colour = uniform_background(a, near, share) if px > 0 else "none"
+    if colour == "none":
         return None, "none"
-    colour = "white" if white > black else "black"
     near_bg = a.min(-1) >= 1.0 - near if colour == "white" else a.max(-1) <= near  # [N,H,W]
     band = np.zeros(near_bg.shape, bool)
     for k, m in enumerate(near_bg.astype(np.uint8)):
@@ -2577,7 +2585,7 @@ class Optimiser:
         self.matcher = matcher
         self.dense_matcher = dense_matcher or self._dense_on_training_images  # (i, j) -> like matcher; weak links
         self.judge_matcher = judge_matcher or self._sift_on_training_images  # (i, j) -> SIFT matches for the checks
-        self.band, self.band_colour = contour_band(self.images.cpu().numpy(), cfg.contour_px)  # [N,H,W] bool / None
+        self.band = contour_band(self.images.cpu().numpy(), cfg.contour_px)[0]  # [N,H,W] bool, or None
         self.callback = callback
         self.gt_depth = gt_depth  # diagnostics only (never a training signal)
         self.names = names  # frame labels for warnings (default "frame <index>")
